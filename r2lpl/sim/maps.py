@@ -23,6 +23,7 @@ DEFAULT_LANE_WIDTH_M = 3.5
 SDF_MARGIN_M = 30.0  # raster extends this far beyond the drivable surface
 SDF_MAX_CELLS = 24_000_000
 SDF_RESOLUTION_M = 0.1
+SDF_EXACT_BAND_M = 0.8  # cells this close to the edge get exact distances
 LANE_GRID_CELL_M = 4.0
 REFERENCE_SPACING_M = 0.25
 NO_LANE = -1
@@ -293,10 +294,27 @@ class RoadMap:
             for hole in poly.interiors:
                 draw.polygon(px(hole.coords), fill=0)
         inside = np.asarray(img, dtype=bool).T  # (nx, ny): index [ix, iy]
+        # PIL's fill is inclusive at the outline; decide the cells along the edge exactly.
+        edge = scipy.ndimage.binary_dilation(inside, iterations=2) & ~scipy.ndimage.binary_erosion(
+            inside, iterations=2)
+        ex, ey = np.nonzero(edge)
+        inside[ex, ey] = shapely.contains_xy(self.drivable, lo[0] + ex * res, lo[1] + ey * res)
         outside_d = scipy.ndimage.distance_transform_edt(~inside) * res
         inside_d = scipy.ndimage.distance_transform_edt(inside) * res
         # cell centres: half a cell from the boundary on either side
         sdf = np.where(inside, -(inside_d - 0.5 * res), outside_d - 0.5 * res)
+        # Near the edge, where the compliance thresholds live, use exact distances: the
+        # raster alone is off by up to ~0.9 cell.
+        bx, by = np.nonzero(np.abs(sdf) < SDF_EXACT_BAND_M)
+        if len(bx) and not self.drivable.is_empty:
+            rings = shapely.get_rings(shapely.get_parts(self.drivable))
+            coords = [np.asarray(r.coords) for r in rings]
+            segs = shapely.linestrings(np.concatenate(
+                [np.stack([c[:-1], c[1:]], 1) for c in coords if len(c) > 1]))
+            _, dist = shapely.STRtree(segs).query_nearest(
+                shapely.points(lo[0] + bx * res, lo[1] + by * res), return_distance=True,
+                all_matches=False)
+            sdf[bx, by] = np.where(inside[bx, by], -dist, dist)
         self._sdf = sdf.astype(np.float32)
         self._sdf_lo, self._sdf_res = lo, res
 
@@ -337,3 +355,186 @@ class RoadMap:
         s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
         li = lane_of[np.clip(np.searchsorted(s_raw, s, side="right") - 1, 0, len(lane_of) - 1)]
         return ReferencePath(xy=xy, heading=polyline_heading(xy), s=s, lane_index=li)
+
+
+# =========================================================================================
+# Metric queries (added for sim/metrics.py and sim/scorer.py; nothing above depends on them)
+#
+# The metrics look up lanes for ~10^5 points per batch (ego centre and corners every step).
+# `MetricLaneGrid` answers `lane_candidates`' question with the same acceptance rules, on a
+# finer grid (fewer candidate segments per point) and a packed float32 segment table (one
+# gather), several times faster. Built lazily, once per RoadMap (`metric_lane_grid`).
+# =========================================================================================
+import weakref  # noqa: E402  (kept inside this block on purpose)
+
+METRIC_GRID_CELL_M = 1.0
+METRIC_GRID_MAX_CELLS = 4_000_000
+_SEG_FIELDS = ("sx", "sy", "dx", "dy", "lo", "hi", "left", "right", "s0", "len", "heading")
+_F = {name: i for i, name in enumerate(_SEG_FIELDS)}
+
+
+@dataclasses.dataclass(frozen=True)
+class LaneHits:
+    """Lanes whose surface contains each point, shapes (..., M); ``lane`` is NO_LANE where not."""
+
+    lane: np.ndarray  # (..., M) lane index or NO_LANE
+    s: np.ndarray  # (..., M) arc length along that lane [m]
+    lateral: np.ndarray  # (..., M) signed offset from its centreline, left + [m]
+    heading: np.ndarray  # (..., M) centreline heading there [rad]
+
+    def best(self, heading: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(lane, s, lane heading) of the best hit per point, as `RoadMap.assign_lanes` ranks them."""
+        cost = np.abs(self.lateral)
+        if heading is not None:
+            dh = self.heading - np.asarray(heading, dtype=self.heading.dtype)[..., None]
+            dh -= (2 * np.pi) * np.round(dh / (2 * np.pi))  # wrapped to [-pi, pi]
+            cost += 10.0 * np.abs(dh)
+        cost[self.lane < 0] = np.inf
+        k = np.argmin(cost, axis=-1)[..., None]
+        lane = np.take_along_axis(self.lane, k, -1)[..., 0]
+        s = np.take_along_axis(self.s, k, -1)[..., 0]
+        h = np.take_along_axis(self.heading, k, -1)[..., 0]
+        found = lane >= 0
+        return lane, np.where(found, s, np.nan), np.where(found, h, np.nan)
+
+
+class MetricLaneGrid:
+    """Point-in-lane queries for the metrics; same acceptance rules as `RoadMap.lane_candidates`."""
+
+    def __init__(self, road: RoadMap, cell_m: float = METRIC_GRID_CELL_M):
+        n = len(road.seg_start)
+        self.origin = (np.minimum(road.seg_start, road.seg_end).min(0) - 10.0) if n else np.zeros(2)
+        first = road.seg_s0 == 0.0
+        last = road.seg_s0 + road.seg_len >= road.lane_length[road.seg_lane] - 1e-6 if n else np.zeros(0, bool)
+        # Accepted along-segment range: 1 cm past lane ends, 0.5 m past inner joints (as lane_candidates).
+        lo = np.where(first, -0.01, np.where(last, 0.0, -0.5))
+        hi = road.seg_len + np.where(last, 0.01, np.where(first, 0.0, 0.5))
+        table = np.zeros((len(_SEG_FIELDS), n + 1), dtype=np.float32)  # (F, S + 1), field-major
+        table[_F["sx"], :n] = road.seg_start[:, 0] - self.origin[0]
+        table[_F["sy"], :n] = road.seg_start[:, 1] - self.origin[1]
+        table[_F["dx"], :n], table[_F["dy"], :n] = road.seg_dir[:, 0], road.seg_dir[:, 1]
+        table[_F["lo"], :n], table[_F["hi"], :n] = lo, hi
+        table[_F["left"], :n], table[_F["right"], :n] = road.seg_left_w, road.seg_right_w
+        table[_F["s0"], :n], table[_F["len"], :n] = road.seg_s0, road.seg_len
+        table[_F["heading"], :n] = road.seg_heading
+        table[_F["lo"], n], table[_F["hi"], n] = 1.0, -1.0  # padding row: never inside
+        self.table = table
+        self.seg_lane = np.r_[road.seg_lane, NO_LANE].astype(np.int64)
+        # register each segment in the cells that meet its accepted rectangle (bounding-box
+        # cells, then a test in the segment frame with the cell's half-diagonal as slack)
+        reach = (np.maximum(road.seg_left_w, road.seg_right_w) + 0.5)[:, None]
+        lo_xy = np.minimum(road.seg_start, road.seg_end) - reach - self.origin
+        hi_xy = np.maximum(road.seg_start, road.seg_end) + reach - self.origin
+        if n:  # a coarser grid for very large maps, as the SDF does
+            area = float(np.prod(hi_xy.max(0) - lo_xy.min(0)))
+            cell_m = max(cell_m, float(np.sqrt(area / METRIC_GRID_MAX_CELLS)))
+        self.cell_m = cell_m
+        bmin = np.floor(lo_xy / cell_m).astype(np.int64)
+        bmax = np.floor(hi_xy / cell_m).astype(np.int64)
+        self.shape = (int(bmax[:, 0].max(initial=0)) + 2, int(bmax[:, 1].max(initial=0)) + 2)
+        span = bmax - bmin + 1
+        count = span[:, 0] * span[:, 1]
+        seg = np.repeat(np.arange(n), count)
+        k = np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)
+        cx = bmin[seg, 0] + k // span[seg, 1]
+        cy = bmin[seg, 1] + k % span[seg, 1]
+        slack = cell_m * np.sqrt(0.5)
+        qx = (cx + 0.5) * cell_m - table[_F["sx"], seg]
+        qy = (cy + 0.5) * cell_m - table[_F["sy"], seg]
+        along = qx * table[_F["dx"], seg] + qy * table[_F["dy"], seg]
+        lat = qy * table[_F["dx"], seg] - qx * table[_F["dy"], seg]
+        near = (along >= table[_F["lo"], seg] - slack) & (along <= table[_F["hi"], seg] + slack)
+        near &= (lat <= table[_F["left"], seg] + slack) & (-lat <= table[_F["right"], seg] + slack)
+        seg, cx, cy = seg[near], cx[near], cy[near]
+        cells = cx * self.shape[1] + cy
+        order = np.argsort(cells, kind="stable")
+        cells, seg = cells[order], seg[order]
+        num_cells = self.shape[0] * self.shape[1]
+        per_cell = np.bincount(cells, minlength=num_cells)
+        width = max(1, int(per_cell.max(initial=1)))
+        cell_table = np.full((num_cells, width), n, dtype=np.int32)  # padded with the dummy row
+        rank = np.arange(len(cells)) - (np.cumsum(per_cell) - per_cell)[cells]
+        cell_table[cells, rank] = seg
+        self.cell_table = cell_table
+
+    def hits(self, xy: np.ndarray, lanes_only: bool = False) -> LaneHits:
+        """Every lane whose surface contains each point of (..., 2).
+
+        With ``lanes_only`` only ``lane`` is filled (s, lateral, heading are None): enough for
+        lane-membership tests and cheaper.
+        """
+        pts = np.asarray(xy, dtype=np.float64)
+        shape = pts.shape[:-1]
+        local = (pts.reshape(-1, 2) - self.origin).astype(np.float32)
+        cell = np.floor(local / self.cell_m).astype(np.int64)
+        ok = (cell[:, 0] >= 0) & (cell[:, 1] >= 0) & (cell[:, 0] < self.shape[0]) & (cell[:, 1] < self.shape[1])
+        cid = np.where(ok, cell[:, 0] * self.shape[1] + cell[:, 1], 0)
+        seg = self.cell_table[cid]  # (P, M)
+        seg[~ok] = self.table.shape[1] - 1
+        # one gather, field-major (F, P, M); the membership test needs only the first 8 fields
+        g = self.table[:_F["s0"] if lanes_only else len(_SEG_FIELDS), seg]
+        rx = local[:, None, 0] - g[_F["sx"]]
+        ry = local[:, None, 1] - g[_F["sy"]]
+        along = rx * g[_F["dx"]] + ry * g[_F["dy"]]
+        lat = ry * g[_F["dx"]] - rx * g[_F["dy"]]
+        inside = (along >= g[_F["lo"]]) & (along <= g[_F["hi"]])
+        inside &= (lat <= g[_F["left"]]) & (-lat <= g[_F["right"]])
+        m = seg.shape[1]
+        lane = np.where(inside, self.seg_lane[seg], NO_LANE).reshape(shape + (m,))
+        if lanes_only:
+            return LaneHits(lane, None, None, None)
+        s = g[_F["s0"]] + np.clip(along, 0.0, g[_F["len"]])
+        return LaneHits(lane, s.reshape(shape + (m,)), lat.reshape(shape + (m,)),
+                        g[_F["heading"]].reshape(shape + (m,)))
+
+
+_METRIC_CACHE: "weakref.WeakKeyDictionary[RoadMap, dict]" = weakref.WeakKeyDictionary()
+
+
+def _metric_cache(road: RoadMap) -> dict:
+    return _METRIC_CACHE.setdefault(road, {})
+
+
+def metric_lane_grid(road: RoadMap) -> MetricLaneGrid:
+    """The map's `MetricLaneGrid`, built on first use."""
+    cache = _metric_cache(road)
+    if "grid" not in cache:
+        cache["grid"] = MetricLaneGrid(road)
+    return cache["grid"]
+
+
+def metric_speed_limit(road: RoadMap) -> np.ndarray:
+    """(L,) speed limit [m/s] the speed-limit metric applies on each lane, NaN where none.
+
+    As the devkit: a lane's own limit; a lane connector's is the largest limit of its
+    predecessor and successor lanes, and unknown if any of them is unknown (or it has none).
+    """
+    cache = _metric_cache(road)
+    if "speed_limit" not in cache:
+        out = road.speed_limit.copy()
+        for i in np.flatnonzero(road.is_connector):
+            edges = road.predecessors[i] + road.successors[i]
+            limits = road.speed_limit[edges] if edges else np.array([np.nan])
+            out[i] = np.nan if np.isnan(limits).any() else limits.max()
+        cache["speed_limit"] = out
+    return cache["speed_limit"]
+
+
+def in_intersection(road: RoadMap, xy: np.ndarray) -> np.ndarray:
+    """True where points (..., 2) lie in one of the map's ``intersection`` areas."""
+    cache = _metric_cache(road)
+    if "intersection" not in cache:
+        areas = [a.geometry for a in road.data.areas if a.kind == "intersection"]
+        geom = shapely.union_all(areas) if areas else None
+        if geom is not None:
+            shapely.prepare(geom)
+        cache["intersection"] = geom
+    geom = cache["intersection"]
+    pts = np.asarray(xy, dtype=np.float64)
+    if geom is None:
+        return np.zeros(pts.shape[:-1], dtype=bool)
+    return shapely.contains_xy(geom, pts[..., 0], pts[..., 1])
+
+
+def has_intersection_areas(road: RoadMap) -> bool:
+    return any(a.kind == "intersection" for a in road.data.areas)

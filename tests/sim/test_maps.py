@@ -1,0 +1,91 @@
+"""Map queries: signed distance to the drivable edge, lane assignment, reference paths."""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from r2lpl.sim import maps, types
+
+from scenes import straight_map
+
+
+def _curve_map() -> types.MapData:
+    """A 90° left arc of radius 20 m (one 3.5 m lane) plus a square drivable_area apart."""
+    a = np.linspace(-np.pi / 2, 0.0, 60)
+    r = 20.0
+    c = np.stack([r * np.cos(a), r + r * np.sin(a)], 1)
+    normal = np.stack([-np.cos(a), -np.sin(a)], 1)  # towards the arc centre = left
+    lane = types.Lane("arc", "lane", "rb", c, c + 1.75 * normal, c - 1.75 * normal, 3.5, 10.0)
+    square = types.MapArea("lot", "carpark", shapely.box(100, 100, 120, 120))
+    return types.MapData("curve", [lane], [square])
+
+
+def test_signed_distance_is_exact_near_the_edge_and_within_a_cell_elsewhere() -> None:
+    data = _curve_map()
+    road = maps.RoadMap(data)
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.uniform(-10, 30, (3000, 2)), rng.uniform(95, 125, (1000, 2))])
+    surface = road.drivable
+    inside = shapely.contains_xy(surface, pts[:, 0], pts[:, 1])
+    exact = shapely.distance(surface.boundary, shapely.points(pts))
+    exact = np.where(inside, -exact, exact)
+    err = np.abs(road.distance_to_drivable(pts) - exact)
+    near_edge = np.abs(exact) < maps.SDF_EXACT_BAND_M - road._sdf_res
+    assert err[near_edge].max() <= 0.02  # where the 0.3 m compliance threshold is decided
+    assert err.max() <= road._sdf_res  # raster accuracy elsewhere
+
+
+def test_distance_outside_the_raster_grows_with_the_distance() -> None:
+    road = maps.RoadMap(straight_map())
+    far = road.distance_to_drivable(np.array([[150.0, 500.0], [150.0, 1000.0]]))
+    assert far[1] > far[0] > 400
+
+
+def test_points_on_a_lane_are_assigned_to_it_with_arc_length_and_offset() -> None:
+    road = maps.RoadMap(straight_map(lanes=2))
+    lane, s, lat = road.assign_lanes(np.array([[12.0, 0.4], [80.0, 3.0], [80.0, 9.0]]))
+    assert road.lane_ids[lane[0]] == "lane0" and road.lane_ids[lane[1]] == "lane1"
+    assert lane[2] == maps.NO_LANE
+    np.testing.assert_allclose(s[:2], [12.0, 80.0])
+    np.testing.assert_allclose(lat[:2], [0.4, -0.5])
+
+
+def test_heading_breaks_ties_between_overlapping_lanes() -> None:
+    x = np.linspace(0, 50, 11)
+    fwd = np.stack([x, np.zeros_like(x)], 1)
+    back = fwd[::-1].copy()
+    half = np.array([0, 1.75])
+    lanes = [types.Lane("east", "lane", "a", fwd, fwd + half, fwd - half, 3.5),
+             types.Lane("west", "lane", "b", back, back - half, back + half, 3.5)]
+    road = maps.RoadMap(types.MapData("two-way", lanes))
+    lane, _, _ = road.assign_lanes(np.array([[20.0, 0.0], [20.0, 0.0]]), np.array([0.0, np.pi]))
+    assert [road.lane_ids[i] for i in lane] == ["east", "west"]
+
+
+def test_lane_graph_links_are_symmetric() -> None:
+    x = np.linspace(0, 20, 5)
+    a = np.stack([x, np.zeros_like(x)], 1)
+    b = a + [20, 0]
+    lanes = [types.Lane("a", "lane", "ra", a, a + [0, 1.75], a - [0, 1.75], 3.5, successors=["b"]),
+             types.Lane("b", "lane", "rb", b, b + [0, 1.75], b - [0, 1.75], 3.5)]
+    road = maps.RoadMap(types.MapData("chain", lanes))
+    assert road.predecessors[1] == [0]
+    assert road.lanes_linked(np.array([0, 1, 0]), np.array([1, 0, 0])).all()
+
+
+def test_reference_path_projection_recovers_arc_length_and_offset() -> None:
+    road = maps.RoadMap(_curve_map())
+    path = road.reference_path(["arc"])
+    np.testing.assert_allclose(path.length, 20 * np.pi / 2, rtol=1e-3)
+    xy, h = path.interpolate(np.array([10.0]))
+    normal = np.array([-np.sin(h[0]), np.cos(h[0])])
+    s, lat, _ = path.project(xy + 0.8 * normal)
+    np.testing.assert_allclose(s, 10.0, atol=0.05)
+    np.testing.assert_allclose(lat, 0.8, atol=0.02)
+
+
+def test_speed_limits_are_per_lane_with_nan_for_unknown() -> None:
+    road = maps.RoadMap(straight_map(speed_limit_mps=None))
+    assert np.isnan(road.speed_limit).all()
+    assert maps.RoadMap(straight_map()).speed_limit.tolist() == [15.0, 15.0]
