@@ -292,9 +292,31 @@ def _lqr_on_grid(state, x, y, heading, cfg: LQRConfig):
     horizon = cfg.tracking_horizon
     velocity, curvature = fit_velocity_curvature_profiles(
         x, y, heading, step, cfg.jerk_penalty, cfg.curvature_rate_penalty)
-    reference_speed = velocity[:, horizon]  # at t + horizon * step (grid holds >= horizon + 1 values)
-    curvature = curvature[:, :horizon]  # at t + k * step, k < horizon
+    # reference speed at t + horizon * step (the grid holds >= horizon + 1 values), curvature at
+    # t + k * step, k < horizon
+    return lqr_law(state, x[:, 0], y[:, 0], heading[:, 0], velocity[:, horizon], curvature[:, :horizon], cfg)
 
+
+@functools.lru_cache(maxsize=8)
+def _horizon_matrices(horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) ones and (N, N) ``later`` with later[k, j] = 1 for k > j: x @ later sums x after j."""
+    later = np.tril(np.ones((horizon, horizon)), k=-1)
+    for a in (ones := np.ones(horizon), later):
+        a.setflags(write=False)
+    return ones, later
+
+
+def lqr_law(state, ref_x, ref_y, ref_heading, reference_speed, curvature, cfg: LQRConfig = LQRConfig()):
+    """The devkit's LQR law: acceleration [m/s^2] (B,) and steering rate [rad/s] (B,) commands.
+
+    state (B, 7); ref_x, ref_y [m], ref_heading [rad] (B,): the reference pose now;
+    reference_speed (B,) [m/s] at t + tracking_horizon * discretization_time; curvature
+    (B, tracking_horizon) [1/m] at t + k * discretization_time. `lqr_commands` fits both from
+    the plan at every call; a caller tracking one fixed plan over many steps may fit once and
+    slice (tuplan_garage's BatchLQRTracker does).
+    """
+    step = cfg.discretization_time_s
+    horizon = cfg.tracking_horizon
     speed = state[:, StateIndex.VELOCITY]
     # Longitudinal one-step LQR: acceleration held over the horizon, v_N = v_0 + (N dt) a.
     lever = horizon * step
@@ -302,9 +324,8 @@ def _lqr_on_grid(state, x, y, heading, cfg: LQRConfig):
     accel = -lever * q_v * (speed - reference_speed) / (lever * q_v * lever + r_a)
 
     # Lateral error state at t: the ego against the reference pose now, in the reference frame.
-    ref_heading = heading[:, 0]
-    dx = state[:, StateIndex.X] - x[:, 0]
-    dy = state[:, StateIndex.Y] - y[:, 0]
+    dx = state[:, StateIndex.X] - ref_x
+    dy = state[:, StateIndex.Y] - ref_y
     lateral = -dx * np.sin(ref_heading) + dy * np.cos(ref_heading)
     heading_err = types.wrap_angle(state[:, StateIndex.HEADING] - ref_heading)
     steering = state[:, StateIndex.STEERING_ANGLE]
@@ -313,16 +334,19 @@ def _lqr_on_grid(state, x, y, heading, cfg: LQRConfig):
     #   heading_{k+1} = heading_k + v_k dt (steering_k / L - curvature_k)
     #   steering_{k+1} = steering_k + dt u
     # so that e_N = z + b u with zero-input response z = A e_0 + g and input response b.
+    # With heading_k = heading_0 + sum_{j<k} inc_j, sum_k vdt_k heading_k = heading_0 sum_k vdt_k
+    # + sum_j inc_j later_j, later_j = sum_{k>j} vdt_k. Sums over the short horizon axis are
+    # products with fixed matrices: numpy's axis-1 cumsum/sum on (B, 10) arrays are ~5x slower.
     k = np.arange(horizon)
-    vdt = (speed[:, None] + (k * step) * accel[:, None]) * step  # (B, N) [m]
+    ones, later = _horizon_matrices(horizon)
+    vdt = speed[:, None] * step + accel[:, None] * (k * step * step)  # (B, N) [m], v_k dt
+    later_vdt = vdt @ later  # (B, N) [m]
     heading_inc = vdt * (steering[:, None] / cfg.wheel_base_m - curvature)  # (B, N) [rad]
-    heading_before = heading_err[:, None] + np.cumsum(heading_inc, axis=1) - heading_inc  # at step k
-    z = (lateral + np.sum(vdt * heading_before, axis=1),
-         _wrap(heading_err + np.sum(heading_inc, axis=1)),
+    z = (lateral + heading_err * (vdt @ ones) + (heading_inc * later_vdt) @ ones,
+         _wrap(heading_err + heading_inc @ ones),
          _wrap(steering))
     b_heading_inc = vdt * (k * step / cfg.wheel_base_m)  # steering after k steps is k dt u
-    b_heading_before = np.cumsum(b_heading_inc, axis=1) - b_heading_inc
-    b = (np.sum(vdt * b_heading_before, axis=1), np.sum(b_heading_inc, axis=1), horizon * step)
+    b = ((b_heading_inc * later_vdt) @ ones, b_heading_inc @ ones, horizon * step)
     q = cfg.q_lateral
     (r_s,) = cfg.r_lateral
     steering_rate = -sum(q[i] * b[i] * z[i] for i in range(3)) / (sum(q[i] * b[i] ** 2 for i in range(3)) + r_s)

@@ -383,19 +383,34 @@ class LaneHits:
     heading: np.ndarray  # (..., M) centreline heading there [rad]
 
     def best(self, heading: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(lane, s, lane heading) of the best hit per point, as `RoadMap.assign_lanes` ranks them."""
-        cost = np.abs(self.lateral)
-        if heading is not None:
-            dh = self.heading - np.asarray(heading, dtype=self.heading.dtype)[..., None]
-            dh -= (2 * np.pi) * np.round(dh / (2 * np.pi))  # wrapped to [-pi, pi]
-            cost += 10.0 * np.abs(dh)
-        cost[self.lane < 0] = np.inf
-        k = np.argmin(cost, axis=-1)[..., None]
-        lane = np.take_along_axis(self.lane, k, -1)[..., 0]
-        s = np.take_along_axis(self.s, k, -1)[..., 0]
-        h = np.take_along_axis(self.heading, k, -1)[..., 0]
-        found = lane >= 0
-        return lane, np.where(found, s, np.nan), np.where(found, h, np.nan)
+        """(lane, s, lane heading) of the best hit per point, as `RoadMap.assign_lanes` ranks them:
+        the smallest |lateral| + 10 |heading difference|; only points in several lanes are ranked."""
+        shape, m = self.lane.shape[:-1], self.lane.shape[-1]
+        lanes = self.lane.reshape(-1, m)
+        inside = lanes >= 0
+        k = np.zeros(len(lanes), dtype=np.int64)  # the only (or first) hit; columns: M is small
+        count = np.zeros(len(lanes), dtype=np.int64)
+        for j in range(m - 1, -1, -1):
+            k[inside[:, j]] = j
+            count += inside[:, j]
+        several = np.flatnonzero(count > 1)
+        if len(several):
+            cost = np.abs(self.lateral.reshape(-1, m)[several])
+            if heading is not None:
+                h = np.broadcast_to(np.asarray(heading, dtype=self.heading.dtype), shape).reshape(-1)[several]
+                dh = self.heading.reshape(-1, m)[several] - h[:, None]
+                dh -= (2 * np.pi) * np.round(dh / (2 * np.pi))  # wrapped to [-pi, pi]
+                cost += 10.0 * np.abs(dh)
+            cost[~inside[several]] = np.inf
+            k[several] = np.argmin(cost, axis=-1)
+        flat = np.arange(len(k)) * m + k
+        lane = lanes.reshape(-1)[flat]
+        missing = lane < 0
+        s = self.s.reshape(-1)[flat].astype(np.float64)
+        h = self.heading.reshape(-1)[flat].astype(np.float64)
+        s[missing] = np.nan
+        h[missing] = np.nan
+        return lane.reshape(shape), s.reshape(shape), h.reshape(shape)
 
 
 class MetricLaneGrid:
@@ -456,12 +471,14 @@ class MetricLaneGrid:
         rank = np.arange(len(cells)) - (np.cumsum(per_cell) - per_cell)[cells]
         cell_table[cells, rank] = seg
         self.cell_table = cell_table
+        self.cell_count = per_cell.astype(np.int64)  # (cells,) segments listed per cell
 
     def hits(self, xy: np.ndarray, lanes_only: bool = False) -> LaneHits:
-        """Every lane whose surface contains each point of (..., 2).
+        """Every lane whose surface contains each point of (..., 2); arrays (..., M).
 
-        With ``lanes_only`` only ``lane`` is filled (s, lateral, heading are None): enough for
-        lane-membership tests and cheaper.
+        Points are processed in groups of equal candidate count (most cells list one or two
+        segments, a few many), so the work follows the real counts, not the widest cell.
+        With ``lanes_only`` only ``lane`` is filled (s, lateral, heading are None).
         """
         pts = np.asarray(xy, dtype=np.float64)
         shape = pts.shape[:-1]
@@ -469,23 +486,35 @@ class MetricLaneGrid:
         cell = np.floor(local / self.cell_m).astype(np.int64)
         ok = (cell[:, 0] >= 0) & (cell[:, 1] >= 0) & (cell[:, 0] < self.shape[0]) & (cell[:, 1] < self.shape[1])
         cid = np.where(ok, cell[:, 0] * self.shape[1] + cell[:, 1], 0)
-        seg = self.cell_table[cid]  # (P, M)
-        seg[~ok] = self.table.shape[1] - 1
-        # one gather, field-major (F, P, M); the membership test needs only the first 8 fields
-        g = self.table[:_F["s0"] if lanes_only else len(_SEG_FIELDS), seg]
-        rx = local[:, None, 0] - g[_F["sx"]]
-        ry = local[:, None, 1] - g[_F["sy"]]
-        along = rx * g[_F["dx"]] + ry * g[_F["dy"]]
-        lat = ry * g[_F["dx"]] - rx * g[_F["dy"]]
-        inside = (along >= g[_F["lo"]]) & (along <= g[_F["hi"]])
-        inside &= (lat <= g[_F["left"]]) & (-lat <= g[_F["right"]])
-        m = seg.shape[1]
-        lane = np.where(inside, self.seg_lane[seg], NO_LANE).reshape(shape + (m,))
-        if lanes_only:
+        count = np.where(ok, self.cell_count[cid], 0)
+        m = self.cell_table.shape[1]
+        lane = np.full((len(cid), m), NO_LANE, dtype=np.int64)
+        outs = None if lanes_only else [np.zeros((len(cid), m), np.float32) for _ in range(3)]
+        order = np.argsort(count, kind="stable")
+        bounds = np.searchsorted(count[order], np.arange(1, m + 2))
+        for w in range(1, m + 1):
+            rows = order[bounds[w - 1]:bounds[w]]
+            if len(rows) == 0:
+                continue
+            seg = self.cell_table[cid[rows], :w]  # (R, w)
+            # one gather, field-major (F, R, w); the membership test needs only the first 8 fields
+            g = self.table[:_F["s0"] if lanes_only else len(_SEG_FIELDS), seg]
+            p = local[rows]
+            rx = p[:, None, 0] - g[_F["sx"]]
+            ry = p[:, None, 1] - g[_F["sy"]]
+            along = rx * g[_F["dx"]] + ry * g[_F["dy"]]
+            lat = ry * g[_F["dx"]] - rx * g[_F["dy"]]
+            inside = (along >= g[_F["lo"]]) & (along <= g[_F["hi"]])
+            inside &= (lat <= g[_F["left"]]) & (-lat <= g[_F["right"]])
+            lane[rows, :w] = np.where(inside, self.seg_lane[seg], NO_LANE)
+            if outs is not None:
+                outs[0][rows, :w] = g[_F["s0"]] + np.clip(along, 0.0, g[_F["len"]])
+                outs[1][rows, :w] = lat
+                outs[2][rows, :w] = g[_F["heading"]]
+        lane = lane.reshape(shape + (m,))
+        if outs is None:
             return LaneHits(lane, None, None, None)
-        s = g[_F["s0"]] + np.clip(along, 0.0, g[_F["len"]])
-        return LaneHits(lane, s.reshape(shape + (m,)), lat.reshape(shape + (m,)),
-                        g[_F["heading"]].reshape(shape + (m,)))
+        return LaneHits(lane, *(o.reshape(shape + (m,)) for o in outs))
 
 
 _METRIC_CACHE: "weakref.WeakKeyDictionary[RoadMap, dict]" = weakref.WeakKeyDictionary()

@@ -1,0 +1,70 @@
+"""Shared helpers for the bench scripts: a reproducible scene and a timing helper."""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import sys
+import time
+from typing import Callable
+
+import numpy as np
+
+from r2lpl.sim import types
+
+
+def single_core() -> None:
+    """Pin BLAS and torch to one thread: the goals are per core."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+def median_time(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def highway_map(map_id: str = "bench-road", length_m: float = 800.0, lanes: int = 3) -> types.MapData:
+    x = np.linspace(0.0, length_m, int(length_m // 5) + 1)
+    out = []
+    for k in range(lanes):
+        c = np.stack([x, np.full_like(x, 3.5 * k)], 1)
+        out.append(types.Lane(f"l{k}", "lane", "rb", c, c + [0, 1.75], c - [0, 1.75], 3.5, 20.0,
+                              left_neighbor=f"l{k + 1}" if k + 1 < lanes else None,
+                              right_neighbor=f"l{k - 1}" if k else None))
+    return types.MapData(map_id, out)
+
+
+def highway_scenario(i: int, num_objects: int = 50, num_steps: int = 171, seed: int = 0,
+                     map_id: str = "bench-road") -> types.Scenario:
+    """Ego on lane 0 with `num_objects - 1` vehicles on three lanes, all at constant speed."""
+    rng = np.random.default_rng(seed + i)
+    t = np.arange(num_steps) * 0.1
+    tr = types.Trajectory.zeros((num_objects, num_steps))
+    speeds = np.r_[rng.uniform(8, 14), rng.uniform(6, 16, num_objects - 1)]
+    x0 = np.r_[50.0, rng.uniform(0, 400, num_objects - 1)]
+    lane = np.r_[0, rng.integers(0, 3, num_objects - 1)]
+    for k in range(num_objects):
+        tr.x[k] = x0[k] + speeds[k] * t
+        tr.y[k] = 3.5 * lane[k]
+        tr.vx[k] = speeds[k]
+        tr.length[k] = types.EGO.length_m if k == 0 else 4.6
+        tr.width[k] = types.EGO.width_m if k == 0 else 1.9
+        tr.valid[k] = True
+    cats = np.full(num_objects, types.ObjectCategory.VEHICLE, dtype=np.int8)
+    cats[0] = types.ObjectCategory.EGO
+    return types.Scenario(f"bench-{i}", "high_magnitude_speed", map_id, 0.1, num_steps, 20, ["l0"],
+                          ["ego"] + [f"v{k}" for k in range(1, num_objects)], cats, tr)
+
+
+def emit(figures: dict) -> None:
+    """The last line of every bench script: one JSON object of its figures."""
+    sys.stdout.flush()
+    print(json.dumps(figures, sort_keys=True))

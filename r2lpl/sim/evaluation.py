@@ -1,0 +1,131 @@
+"""Evaluate a planner on a scenario set: batched closed loop, every metric, one row a scenario."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import json
+import multiprocessing
+import os
+import pathlib
+from typing import Callable, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from r2lpl.sim import maps as maps_lib
+from r2lpl.sim import metrics as metrics_lib
+from r2lpl.sim import planners as planners_lib
+from r2lpl.sim import runner, types
+
+DEFAULT_BATCH_SIZE = 64
+
+METRICS_SCHEMA = pa.schema(
+    [("scenario_id", pa.string()), ("scenario_type", pa.string()), ("score", pa.float64())]
+    + [(name, pa.float64()) for name in metrics_lib.METRIC_NAMES]
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationResult:
+    """Per-scenario metric rows (METRICS_SCHEMA) and the benchmark summary."""
+
+    table: pa.Table
+    summary: dict
+
+    def write(self, out_dir: str | os.PathLike) -> pathlib.Path:
+        out = pathlib.Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = out / "metrics.parquet.tmp"
+        pq.write_table(self.table, tmp)
+        os.replace(tmp, out / "metrics.parquet")
+        tmp = out / "summary.json.tmp"
+        tmp.write_text(json.dumps(self.summary, indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, out / "summary.json")
+        return out
+
+
+_ROAD_MAPS: dict[str, maps_lib.RoadMap] = {}  # per process: maps are built once
+
+
+def road_maps_for(scenario_set: types.ScenarioSet) -> dict[str, maps_lib.RoadMap]:
+    """RoadMap per map_id of the set, cached for the life of the process."""
+    for map_id, data in scenario_set.maps.items():
+        if map_id not in _ROAD_MAPS or _ROAD_MAPS[map_id].data is not data:
+            _ROAD_MAPS[map_id] = maps_lib.RoadMap(data)
+    return {k: _ROAD_MAPS[k] for k in scenario_set.maps}
+
+
+def metric_rows(results: Sequence[runner.SimulationResult]) -> pa.Table:
+    cols: dict[str, list] = {f.name: [] for f in METRICS_SCHEMA}
+    for res in results:
+        m = res.metrics
+        cols["scenario_id"] += res.batch.scenario_ids
+        cols["scenario_type"] += [s.scenario_type for s in res.batch.scenarios]
+        cols["score"] += m.score.tolist()
+        for name in metrics_lib.METRIC_NAMES:
+            cols[name] += m.values[name].tolist()
+    return pa.table(cols, schema=METRICS_SCHEMA)
+
+
+def summarise(table: pa.Table) -> dict:
+    """Benchmark score = mean per-scenario score × 100; per-metric and per-type means."""
+    score = table.column("score").to_numpy()
+    out = {
+        "score": float(score.mean() * 100) if len(score) else float("nan"),
+        "num_scenarios": int(table.num_rows),
+        "metrics": {n: float(table.column(n).to_numpy().mean()) for n in metrics_lib.METRIC_NAMES},
+    }
+    types_col = np.array(table.column("scenario_type").to_pylist())
+    out["by_type"] = {
+        t: {"score": float(score[types_col == t].mean() * 100), "num_scenarios": int((types_col == t).sum())}
+        for t in sorted(set(types_col.tolist()))
+    }
+    return out
+
+
+def _simulate_chunk(scenarios: list[types.Scenario], maps: dict[str, types.MapData],
+                    planner_name: str, cfg: runner.SimConfig) -> pa.Table:
+    road_maps = road_maps_for(types.ScenarioSet(scenarios, maps))
+    planner = planners_lib.make_planner(planner_name)
+    res = runner.simulate(runner.make_batch(scenarios, road_maps), planner, cfg)
+    return metric_rows([res])
+
+
+def evaluate_set(scenario_set: types.ScenarioSet, planner_name: str,
+                 cfg: runner.SimConfig = runner.SimConfig(), batch_size: int = DEFAULT_BATCH_SIZE,
+                 workers: int = 1, on_batch: Callable[[int], None] | None = None) -> EvaluationResult:
+    """Simulate every scenario of the set with one planner; rows come back in the set's order.
+
+    Batches are formed per map so that one batch shares one RoadMap. With ``workers > 1``
+    batches run in worker processes.
+    """
+    planners_lib.make_planner(planner_name)  # fail fast on a bad name, before any work
+    chunks: list[list[types.Scenario]] = []
+    by_map: dict[str, list[types.Scenario]] = {}
+    for s in scenario_set.scenarios:
+        by_map.setdefault(s.map_id, []).append(s)
+    for map_id in sorted(by_map):
+        chunks += list(runner.iter_batches(by_map[map_id], batch_size))
+    tables: list[pa.Table | None] = [None] * len(chunks)
+    if workers <= 1:
+        for i, c in enumerate(chunks):
+            tables[i] = _simulate_chunk(c, {c[0].map_id: scenario_set.maps[c[0].map_id]}, planner_name, cfg)
+            if on_batch:
+                on_batch(len(c))
+    else:
+        ctx = multiprocessing.get_context("fork")
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_simulate_chunk, c, {c[0].map_id: scenario_set.maps[c[0].map_id]},
+                                   planner_name, cfg): i for i, c in enumerate(chunks)}
+            for fut in concurrent.futures.as_completed(futures):
+                i = futures[fut]
+                tables[i] = fut.result()
+                if on_batch:
+                    on_batch(len(chunks[i]))
+    table = pa.concat_tables(tables) if tables else METRICS_SCHEMA.empty_table()
+    order = {s.scenario_id: i for i, s in enumerate(scenario_set.scenarios)}
+    idx = np.argsort([order[x] for x in table.column("scenario_id").to_pylist()], kind="stable")
+    table = table.take(pa.array(idx))
+    return EvaluationResult(table, summarise(table))

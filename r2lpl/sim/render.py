@@ -1,0 +1,114 @@
+"""Top-down pictures of a scenario: map, lanes, boxes and the ego's drive (matplotlib)."""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.patches as mpatches  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import shapely  # noqa: E402
+
+from r2lpl.sim import geometry, maps as maps_lib, types  # noqa: E402
+
+AREA_STYLE = {
+    "drivable_area": ("#d9d9d9", 1), "intersection": ("#cfcfcf", 2), "carpark": ("#c9d6e3", 2),
+    "walkway": ("#e9e2cf", 1), "crosswalk": ("#ffffff", 3), "stop_line": ("#b22222", 4),
+}
+CATEGORY_COLOUR = {
+    types.ObjectCategory.VEHICLE: "#4a78b5", types.ObjectCategory.PEDESTRIAN: "#d17a22",
+    types.ObjectCategory.BICYCLE: "#7b4fa3", types.ObjectCategory.TRAFFIC_CONE: "#e8590c",
+    types.ObjectCategory.BARRIER: "#868e96", types.ObjectCategory.CZONE_SIGN: "#f08c00",
+    types.ObjectCategory.GENERIC_OBJECT: "#495057",
+}
+LIGHT_COLOUR = {types.TrafficLight.GREEN: "#2b8a3e", types.TrafficLight.YELLOW: "#f59f00",
+                types.TrafficLight.RED: "#c92a2a"}
+
+
+def _fill(ax, geom, colour: str, z: int, alpha: float = 1.0, edge: str = "none") -> None:
+    for poly in shapely.get_parts(geom):
+        if poly.geom_type != "Polygon" or poly.is_empty:
+            continue
+        ax.fill(*poly.exterior.xy, color=colour, zorder=z, alpha=alpha, ec=edge, lw=0.5)
+        for hole in poly.interiors:
+            ax.fill(*hole.xy, color="white", zorder=z)
+
+
+def draw_map(ax, road_map: maps_lib.RoadMap, route: list[str] | None = None,
+             lights: dict[str, int] | None = None) -> None:
+    """Drivable surface, areas, lane centrelines (route highlighted) and light states."""
+    _fill(ax, road_map.drivable, "#e6e6e6", 0)
+    for area in road_map.data.areas:
+        colour, z = AREA_STYLE.get(area.kind, ("#dddddd", 1))
+        _fill(ax, area.geometry, colour, z, alpha=0.9, edge="#999999" if area.kind == "crosswalk" else "none")
+    route = set(route or [])
+    lights = lights or {}
+    for lane in road_map.lanes:
+        c = lane.centerline
+        on_route = lane.lane_id in route
+        style = dict(color="#2f9e44" if on_route else "#adb5bd", lw=1.6 if on_route else 0.6,
+                     ls="--" if lane.kind == "lane_connector" else "-", zorder=5 if on_route else 3)
+        ax.plot(c[:, 0], c[:, 1], **style)
+        for bound in (lane.left_boundary, lane.right_boundary):
+            if len(bound) >= 2 and lane.kind == "lane":
+                ax.plot(bound[:, 0], bound[:, 1], color="#868e96", lw=0.4, zorder=2)
+        state = lights.get(lane.lane_id)
+        if state in LIGHT_COLOUR:
+            ax.plot(c[:2, 0], c[:2, 1], color=LIGHT_COLOUR[state], lw=4, zorder=6)
+
+
+def draw_boxes(ax, tr: types.Trajectory, categories: np.ndarray, step: int, skip_ego: bool = True) -> None:
+    """Object boxes at one step, coloured by category, with a heading tick."""
+    corners = geometry.box_corners(tr.x[:, step], tr.y[:, step], tr.heading[:, step],
+                                   tr.length[:, step], tr.width[:, step])
+    for i in range(tr.shape[0]):
+        if not tr.valid[i, step] or (skip_ego and categories[i] == types.ObjectCategory.EGO):
+            continue
+        colour = CATEGORY_COLOUR.get(types.ObjectCategory(int(categories[i])), "#495057")
+        ax.add_patch(mpatches.Polygon(corners[i], closed=True, fc=colour, ec="black", lw=0.4,
+                                      alpha=0.85, zorder=8))
+
+
+def render_scenario(scenario: types.Scenario, road_map: maps_lib.RoadMap, out: str | os.PathLike,
+                    rollout: np.ndarray | None = None, rollout_label: str = "simulated",
+                    step: int | None = None, title: str | None = None, radius_m: float = 60.0) -> None:
+    """Save a PNG: the map around the ego, objects at ``step`` (default: current step),
+    the ego's logged drive and, when given, a simulated drive ``rollout`` (T, 3: x, y, heading
+    of the box centre)."""
+    step = scenario.current_step if step is None else step
+    tr = scenario.tracks
+    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    lights = {k: int(v[step]) for k, v in scenario.traffic_lights.items()}
+    draw_map(ax, road_map, scenario.route_lane_ids, lights)
+    draw_boxes(ax, tr, scenario.categories, step)
+    for i in range(1, tr.shape[0]):  # other vehicles' future paths, faint
+        if scenario.categories[i] in (types.ObjectCategory.VEHICLE, types.ObjectCategory.BICYCLE,
+                                      types.ObjectCategory.PEDESTRIAN):
+            v = tr.valid[i, step:]
+            ax.plot(tr.x[i, step:][v], tr.y[i, step:][v], color="#74c0fc", lw=0.5, zorder=7)
+    ax.plot(tr.x[0], tr.y[0], color="#1c7ed6", lw=1.5, ls=":", zorder=9, label="expert (log)")
+    ego_c = geometry.box_corners(tr.x[0, step], tr.y[0, step], tr.heading[0, step],
+                                 types.EGO.length_m, types.EGO.width_m)
+    ax.add_patch(mpatches.Polygon(ego_c, closed=True, fc="#e03131", ec="black", lw=0.6, zorder=10,
+                                  label="ego"))
+    if rollout is not None:
+        ax.plot(rollout[:, 0], rollout[:, 1], color="#e03131", lw=1.5, zorder=9, label=rollout_label)
+        end = geometry.box_corners(rollout[-1, 0], rollout[-1, 1], rollout[-1, 2],
+                                   types.EGO.length_m, types.EGO.width_m)
+        ax.add_patch(mpatches.Polygon(end, closed=True, fc="none", ec="#e03131", lw=1.0, zorder=10))
+    cx, cy = tr.x[0, step], tr.y[0, step]
+    xs = np.r_[tr.x[0], cx - radius_m, cx + radius_m]
+    ys = np.r_[tr.y[0], cy - radius_m, cy + radius_m]
+    pad = 5.0
+    ax.set_xlim(xs.min() - pad, xs.max() + pad)
+    ax.set_ylim(ys.min() - pad, ys.max() + pad)
+    ax.set_aspect("equal")
+    ax.set_title(title or f"{scenario.scenario_id} ({scenario.scenario_type})", fontsize=9)
+    ax.legend(loc="upper right", fontsize=7)
+    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]")
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
