@@ -4,7 +4,7 @@ import pathlib
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parent
-for sub in ("sim",):
+for sub in ("sim", "pipeline", ""):
     sys.path.insert(0, str(ROOT / sub))
 
 REAL_DATA = ROOT.parent.parent / "shared" / "data" / "real"

@@ -51,12 +51,12 @@ def _print_summary(summary: dict, title: str) -> None:
     from r2lpl.sim import metrics
 
     table = Table(title=title)
-    table.add_column("scenarios", justify="right")
-    table.add_column("score", justify="right")
+    table.add_column("metric")
+    table.add_column("mean", justify="right")
+    table.add_row("[bold]score[/bold] (× 100)", f"[bold]{summary['score']:.2f}[/bold]")
+    table.add_row("scenarios", str(summary["num_scenarios"]))
     for name in metrics.METRIC_NAMES:
-        table.add_column(name.replace("_", " "), justify="right")
-    table.add_row(str(summary["num_scenarios"]), f"{summary['score']:.2f}",
-                  *[f"{summary['metrics'][n]:.3f}" for n in metrics.METRIC_NAMES])
+        table.add_row(name, f"{summary['metrics'][name]:.3f}")
     out_console.print(table)
     if len(summary.get("by_type", {})) > 1:
         per_type = Table(title="by scenario type")

@@ -335,7 +335,16 @@ class RoadMap:
 
     # -- routes -------------------------------------------------------------------------
     def reference_path(self, lane_ids: list[str]) -> ReferencePath:
-        """The route's centreline as one path: route lanes' centrelines joined in order."""
+        """The route's centreline as one path: route lanes' centrelines joined in order.
+
+        Cached per route: many scenarios of a map share routes, and the path's KD-tree."""
+        key = tuple(lane_ids)
+        cache = self.__dict__.setdefault("_reference_paths", {})
+        if key not in cache:
+            cache[key] = self._reference_path(lane_ids)
+        return cache[key]
+
+    def _reference_path(self, lane_ids: list[str]) -> ReferencePath:
         idx = [self.lane_index[l] for l in lane_ids if l in self.lane_index]
         if not idx:
             raise ValueError(f"map {self.map_id!r}: route has no lane of this map")

@@ -106,9 +106,27 @@ class LogReplayPlanner:
         self.times_s = plan_times(horizon_s, step_s)
 
     def reset(self, batch_info: Any = None) -> None:
-        pass
+        self._rear = None
+        log = getattr(batch_info, "log", None)
+        if log is None or not log.valid[:, 0].any():
+            return
+        # The whole plan source once per batch: the logged ego, carried on past its last valid
+        # step at that step's velocity, as rear-axle poses; plan() then only slices it.
+        t = log.shape[-1]
+        steps = np.arange(t + len(self.times_s))
+        valid = np.pad(log.valid[:, 0], ((0, 0), (0, len(self.times_s))))
+        last = np.maximum.accumulate(np.where(valid, steps[None], -1), axis=1)
+        gi = np.maximum(last, 0)
+        rows = np.arange(log.shape[0])[:, None]
+        ahead_s = (steps[None] - gi) * float(getattr(batch_info, "dt", PLAN_STEP_S))
+        x = log.x[rows, 0, gi] + log.vx[rows, 0, gi] * ahead_s
+        y = log.y[rows, 0, gi] + log.vy[rows, 0, gi] * ahead_s
+        self._rear = _center_to_rear(x, y, log.heading[rows, 0, gi])  # (B, T + H, 3)
 
     def plan(self, obs: Observation) -> PlannedTrajectory:
+        if getattr(self, "_rear", None) is not None and self._rear.shape[0] == obs.ego_state.shape[0]:
+            steps = obs.step + np.rint(self.times_s / obs.dt).astype(np.int64)
+            return PlannedTrajectory(self._rear[:, steps], self.times_s.copy())
         fut = obs.expert_future
         if fut is None:
             raise ValueError("log-replay needs Observation.expert_future: run it as a privileged planner")
@@ -117,6 +135,10 @@ class LogReplayPlanner:
         bsz, _, f = fut.shape
         i = np.minimum(steps, f - 1)
         valid = fut.valid[:, 0, i] & (steps < f)[None]  # (B, H)
+        if valid.all():  # the log covers the horizon: no extrapolation needed
+            take = slice(0, h) if np.array_equal(steps, np.arange(h)) else i
+            poses = _center_to_rear(fut.x[:, 0, take], fut.y[:, 0, take], fut.heading[:, 0, take])
+            return PlannedTrajectory(poses, self.times_s.copy())
         # each pose takes the last valid index at or before it (-1: none yet), moved on from there
         last = np.maximum.accumulate(np.where(valid, np.arange(h)[None], -1), axis=1)
         gi = i[np.maximum(last, 0)]

@@ -191,16 +191,21 @@ def simulate(batch: SimBatch, planner: planners_lib.Planner, cfg: SimConfig = Si
     ego_states = np.zeros((b, t_all, len(controller_lib.StateIndex)))
     ego_states[:, start] = controller_lib.initial_state_from_track(
         log.map(lambda a: a[:, 0, :start + 1]))
-    objects = log.map(lambda a: a.copy())
+    # NR objects are the log itself (only validity changes); reactive ones are written per step.
+    objects = log.map(lambda a: a.copy()) if cfg.agents == "idm" else dataclasses.replace(
+        log, valid=log.valid.copy())
     objects.valid[:, 0] = False  # the ego slot: planners see the ego separately
     if cfg.agents == "idm":
         agent_state = agents_lib.init_idm_agents(log, batch.categories, batch.maps, start)
         objects.valid[:, :, start + 1:] = False  # filled in as the agents move
     planner.reset(batch)
 
+    if planner.privileged:  # the logged objects with the ego slot masked, sliced per step
+        logged_objects = objects if cfg.agents == "log" else dataclasses.replace(
+            log, valid=log.valid & (np.arange(n) > 0)[None, :, None])
+
     def objects_future(t: int) -> types.Trajectory:
-        fut = log.map(lambda a: a[:, :, t:t + PRIVILEGED_FUTURE_STEPS])
-        return dataclasses.replace(fut, valid=fut.valid & (np.arange(n) > 0)[None, :, None])
+        return logged_objects.map(lambda a: a[:, :, t:t + PRIVILEGED_FUTURE_STEPS])
     plans = None
     plan_times = None
 
