@@ -176,6 +176,23 @@ def _history(tr: types.Trajectory, t: int, h: int) -> types.Trajectory:
         [np.zeros(a.shape[:-1] + (pad,), a.dtype), a[..., :t + 1]], axis=-1))
 
 
+def _chord_speed_state(state: np.ndarray, log: types.Trajectory, t: int, dt: float) -> np.ndarray:
+    """The perfect controller's speeds are chords between consecutive poses; start from the
+    same definition (speed of the last logged step, acceleration from the two before) so the
+    handover to simulation adds no artificial jump to the comfort signals."""
+    if t < 2:
+        return state
+    si = controller_lib.StateIndex
+    x, y, h = log.x[:, 0, t - 2:t + 1], log.y[:, 0, t - 2:t + 1], log.heading[:, 0, t - 2:t + 1]
+    mid = h[:, :-1] + 0.5 * types.wrap_angle(np.diff(h, axis=1))
+    chord = (np.cos(mid) * np.diff(x, axis=1) + np.sin(mid) * np.diff(y, axis=1)) / dt  # (B, 2)
+    ok = log.valid[:, 0, t - 2:t + 1].all(axis=1)
+    out = state.copy()
+    out[:, si.VELOCITY] = np.where(ok, chord[:, 1], state[:, si.VELOCITY])
+    out[:, si.ACCELERATION] = np.where(ok, (chord[:, 1] - chord[:, 0]) / dt, state[:, si.ACCELERATION])
+    return out
+
+
 def simulate(batch: SimBatch, planner: planners_lib.Planner, cfg: SimConfig = SimConfig()
              ) -> SimulationResult:
     """Closed-loop simulation of one batch; returns tracks, states and every metric."""
@@ -191,6 +208,8 @@ def simulate(batch: SimBatch, planner: planners_lib.Planner, cfg: SimConfig = Si
     ego_states = np.zeros((b, t_all, len(controller_lib.StateIndex)))
     ego_states[:, start] = controller_lib.initial_state_from_track(
         log.map(lambda a: a[:, 0, :start + 1]))
+    if cfg.controller == "perfect":
+        ego_states[:, start] = _chord_speed_state(ego_states[:, start], log, start, dt)
     # NR objects are the log itself (only validity changes); reactive ones are written per step.
     objects = log.map(lambda a: a.copy()) if cfg.agents == "idm" else dataclasses.replace(
         log, valid=log.valid.copy())
