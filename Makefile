@@ -23,6 +23,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/sim_throughput.py
 	$(BIN)/python bench/q_score.py
+	$(BIN)/python bench/generate.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

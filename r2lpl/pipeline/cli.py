@@ -100,6 +100,47 @@ def evaluate(
     console.print(f"wrote {out / 'metrics.parquet'} and {out / 'summary.json'}")
 
 
+class Split(str, enum.Enum):
+    synth_val = "synth-val"
+    synth_random = "synth-random"
+    synth_hard = "synth-hard"
+    synth_train = "synth-train"
+
+
+@app.command()
+def generate(
+    split: Annotated[Split, typer.Option(help="Benchmark split or the training pool (recipes in "
+                                              "r2lpl.sim.synthetic.splits).")],
+    out: Annotated[pathlib.Path, typer.Option(help="Output scenario set folder (FORMAT.md).")],
+    num: Annotated[Optional[int], typer.Option(min=1, help="Scenarios per type (synth-hard: kept of 5x as "
+                                                           "many candidates); default: the split's.")] = None,
+    seed: Annotated[int, typer.Option(min=0, help="Split seed: same seed, byte-identical files.")] = 0,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 1,
+) -> None:
+    """Generate a synthetic scenario set: the 14 scenario types driven by the privileged expert."""
+    from r2lpl.sim import format as fmt
+    from r2lpl.sim.synthetic import splits
+
+    total = sum(splits.candidate_counts(split.value, num).values())
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=console, transient=True) as progress:
+        task = progress.add_task(f"{split.value} (maps, then scenarios)", total=total)
+        scenario_set, report = splits.generate_split_with_report(
+            split.value, num=num, seed=seed, workers=workers, on_progress=lambda n: progress.advance(task, n))
+    fmt.write_scenario_set(scenario_set, out)
+    table = Table(title=f"{split.value} · seed {seed} · {report.seconds:.0f} s")
+    table.add_column("type", no_wrap=True, min_width=max(len(t) for t in report.counts))
+    for name in ("kept", "candidates", "draws", "rejected", "discarded", "redrawn"):
+        table.add_column(name, justify="right")
+    for t, n in report.counts.items():
+        table.add_row(t, str(n), str(report.candidates[t]), str(report.attempts[t]), str(report.rejected[t]),
+                      str(report.discarded[t]), str(report.redrawn[t]))
+    table.add_row("all", str(report.total), *(str(sum(getattr(report, k).values()))
+                                              for k in ("candidates", "attempts", "rejected", "discarded", "redrawn")))
+    out_console.print(table)
+    console.print(f"wrote {report.total} scenarios on {len(scenario_set.maps)} maps to {out}")
+
+
 def _import(kind: str, sources: list[pathlib.Path], out: pathlib.Path) -> None:
     from r2lpl.sim import format as fmt
     from r2lpl.sim import importers
