@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test demo bench clean
+.PHONY: setup test demo bench clean serve
 
 setup: $(STAMP)
 
@@ -17,13 +17,19 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
+# R²LPL end to end (pipeline/demo.py, preset `demo`): scenarios, base planner, 3 rounds, round table, report.
 demo: $(STAMP)
-	$(BIN)/python -m r2lpl.pipeline.demo
+	$(BIN)/python -m r2lpl.pipeline.demo --store $(or $(R2LPL_STORE),runs)
+
+# A local Prefect server + worker for the deployments in prefect.yaml (docs/serve.md); Ctrl-C stops both.
+serve: $(STAMP)
+	$(BIN)/python -m r2lpl.pipeline.serve --store $(or $(R2LPL_STORE),runs)
 
 bench: $(STAMP)
 	$(BIN)/python bench/sim_throughput.py
 	$(BIN)/python bench/q_score.py
 	$(BIN)/python bench/generate.py
+	$(BIN)/python bench/fanout.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -4,7 +4,7 @@ import pathlib
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parent
-for sub in ("sim", "pipeline", ""):
+for sub in ("sim", "model", "storage", "tasks", "pipeline", ""):
     sys.path.insert(0, str(ROOT / sub))
 
-REAL_DATA = ROOT.parent.parent / "shared" / "data" / "real"
+from real_data import REAL_DATA  # noqa: E402,F401  (kept for old imports)

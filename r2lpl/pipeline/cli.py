@@ -78,6 +78,8 @@ def evaluate(
     workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 1,
     batch_size: Annotated[int, typer.Option(min=1, help="Scenarios simulated in lockstep.")] = 64,
     skip_invalid: Annotated[bool, typer.Option(help="Skip invalid scenarios with a reason.")] = False,
+    mcap_dir: Annotated[Optional[pathlib.Path], typer.Option(
+        help="Also write each scenario's drive as <scenario_id>.mcap here (open in Foxglove).")] = None,
 ) -> None:
     """Closed-loop evaluation of a planner: per-scenario metrics and the benchmark score."""
     from r2lpl.sim import evaluation, planners, runner
@@ -92,12 +94,14 @@ def evaluate(
                   TimeElapsedColumn(), console=console, transient=True) as progress:
         task = progress.add_task(f"{planner} {cfg.controller}/{cfg.agents}", total=len(scenario_set))
         result = evaluation.evaluate_set(scenario_set, planner, cfg, batch_size=batch_size,
-                                         workers=workers,
+                                         workers=workers, mcap_dir=mcap_dir,
                                          on_batch=lambda n: progress.advance(task, n))
     result.write(out)
     _print_summary(result.summary, f"{planner} · {cfg.controller} · "
                    f"{'NR' if cfg.agents == 'log' else 'R'} · {scenarios}")
     console.print(f"wrote {out / 'metrics.parquet'} and {out / 'summary.json'}")
+    if mcap_dir is not None:
+        console.print(f"wrote {len(scenario_set)} MCAP drive logs to {mcap_dir}")
 
 
 class Split(str, enum.Enum):
@@ -129,9 +133,9 @@ def generate(
             split.value, num=num, seed=seed, workers=workers, on_progress=lambda n: progress.advance(task, n))
     fmt.write_scenario_set(scenario_set, out)
     table = Table(title=f"{split.value} · seed {seed} · {report.seconds:.0f} s")
-    table.add_column("type", no_wrap=True, min_width=max(len(t) for t in report.counts))
+    table.add_column("type", overflow="fold")
     for name in ("kept", "candidates", "draws", "rejected", "discarded", "redrawn"):
-        table.add_column(name, justify="right")
+        table.add_column(name, justify="right", no_wrap=True, min_width=len(name))
     for t, n in report.counts.items():
         table.add_row(t, str(n), str(report.candidates[t]), str(report.attempts[t]), str(report.rejected[t]),
                       str(report.discarded[t]), str(report.redrawn[t]))
@@ -178,19 +182,45 @@ def import_scenarionet(
 
 @app.command()
 def render(
-    scenarios: Annotated[pathlib.Path, typer.Option(help="Scenario set folder.")],
-    scenario_id: Annotated[str, typer.Option(help="Scenario to draw.")],
     out: Annotated[pathlib.Path, typer.Option(help="PNG file to write.")],
+    scenarios: Annotated[Optional[pathlib.Path], typer.Option(help="Scenario set folder.")] = None,
+    scenario_id: Annotated[Optional[str], typer.Option(help="Scenario to draw.")] = None,
+    mcap: Annotated[Optional[pathlib.Path], typer.Option(
+        help="Draw a recorded drive (.mcap from evaluate --mcap-dir) instead of a scenario set.")] = None,
     rollout: Annotated[Optional[str], typer.Option(
         help="Also simulate this planner and draw its drive (e.g. idm).")] = None,
     controller: Annotated[Controller, typer.Option()] = Controller.lqr,
     agents: Annotated[Agents, typer.Option()] = Agents.log,
+    mined: Annotated[Optional[pathlib.Path], typer.Option(
+        help="Draw a mined state: a targets .parquet (or a folder of them, e.g. `r2lpl r2 --out`).")] = None,
+    row: Annotated[int, typer.Option(min=0, help="With --mined: the targets row to draw.")] = 0,
+    anchors: Annotated[Optional[pathlib.Path], typer.Option(
+        help="With --mined: anchors.npz or a checkpoint .pt (default: anchors.npz beside the targets).")] = None,
+    rollout_strip: Annotated[Optional[pathlib.Path], typer.Option(
+        help="Draw a rollout strip: a folder with rollout_steps*.parquet and targets*.parquet.")] = None,
 ) -> None:
-    """Draw the map, lanes, boxes and the ego's drive of one scenario."""
+    """Draw the map, lanes, boxes and the ego's drive of one scenario (or of an MCAP drive log,
+    a mined state with its candidates: --mined, or a rollout's failure window: --rollout-strip)."""
     import numpy as np
 
     from r2lpl.sim import evaluation, planners, render as render_lib, runner
 
+    if mined is not None or rollout_strip is not None:
+        _render_r2(out, scenarios, scenario_id, mined, row, anchors, rollout_strip)
+        return
+    if mcap is not None:
+        from r2lpl.storage import mcap_log
+
+        try:
+            log = mcap_log.read_drive(mcap)
+        except mcap_log.DriveLogError as e:
+            _fail(str(e))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        render_lib.draw_drive(log, out)
+        console.print(f"wrote {out}")
+        return
+    if scenarios is None or scenario_id is None:
+        _fail("render: give --scenarios and --scenario-id, or --mcap FILE")
     scenario_set = _read_set(scenarios)
     try:
         scenario = scenario_set.by_id(scenario_id)
@@ -207,6 +237,359 @@ def render(
     out.parent.mkdir(parents=True, exist_ok=True)
     render_lib.render_scenario(scenario, road_maps[scenario.map_id], out, rollout=drive, rollout_label=label)
     console.print(f"wrote {out}")
+
+
+def _render_r2(out, scenarios, scenario_id, mined, row, anchors, rollout_strip) -> None:
+    from r2lpl.model import anchors as anchors_lib
+    from r2lpl.model import checkpoint as checkpoint_lib
+    from r2lpl.sim import evaluation
+    from r2lpl.tasks import pictures
+
+    if scenarios is None:
+        _fail("render --mined/--rollout-strip: give --scenarios, the set the rollout ran on")
+    scenario_set = _read_set(scenarios)
+    road_maps = evaluation.road_maps_for(scenario_set)
+    try:
+        targets = pictures.read_tables(mined or rollout_strip, "targets")
+    except ValueError as e:
+        _fail(str(e))
+    if mined is not None:
+        if row >= targets.num_rows:
+            _fail(f"{mined}: --row {row} but the targets have {targets.num_rows} rows")
+        rec = targets.slice(row, 1).to_pylist()[0]
+        src = anchors or ((mined if mined.is_dir() else mined.parent) / "anchors.npz")
+        try:
+            lib = (checkpoint_lib.load_checkpoint(src)[1] if src.suffix == ".pt" else anchors_lib.load_library(src))
+        except (OSError, ValueError) as e:
+            _fail(f"{src}: cannot read the anchors ({e}); give --anchors anchors.npz or a checkpoint .pt")
+        scenario = scenario_set.by_id(rec["scenario_id"])
+        pictures.mined_state_figure(rec, scenario, road_maps[scenario.map_id], lib, out)
+    else:
+        steps = pictures.read_tables(rollout_strip, "rollout_steps")
+        if scenario_id is None:  # the scenario with the most failure-window frames
+            ids = [r["scenario_id"] for r in targets.select(["scenario_id", "reasons"]).to_pylist()
+                   if "failure" in r["reasons"]] or targets.column("scenario_id").to_pylist()
+            if not ids:
+                _fail(f"{rollout_strip}: no mined frame to draw; give --scenario-id")
+            scenario_id = max(sorted(set(ids)), key=ids.count)
+        try:
+            scenario = scenario_set.by_id(scenario_id)
+        except KeyError:
+            _fail(f"{scenarios}: no scenario {scenario_id!r}")
+        pictures.rollout_strip_figure(steps, targets, scenario, road_maps[scenario.map_id], out)
+    console.print(f"wrote {out}")
+
+
+class RetrievalMode(str, enum.Enum):
+    r2 = "r2"
+    road = "road"
+
+
+@app.command("r2")
+def r2(
+    checkpoint: Annotated[pathlib.Path, typer.Option(help="Policy checkpoint pi_r (.pt).")],
+    scenarios: Annotated[pathlib.Path, typer.Option(help="Scenario set folder (FORMAT.md).")],
+    out: Annotated[pathlib.Path, typer.Option(help="Folder for the tables, samples.npz and summary.json.")],
+    mode: Annotated[RetrievalMode, typer.Option(help="r2: retrieved targets; road: RoaD-style (log re-anchored).")]
+    = RetrievalMode.r2,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes (one rollout batch each).")] = 1,
+    batch_size: Annotated[int, typer.Option(min=1, help="Scenarios simulated in lockstep.")] = 64,
+) -> None:
+    """The R² check: rollout → mine → retrieve, then 4 s from each mined state with the target vs
+    the policy's own choice (collision and off-road rates)."""
+    import dataclasses
+
+    from r2lpl.model import checkpoint as checkpoint_lib
+    from r2lpl.sim import evaluation
+    from r2lpl.tasks import r2check, retrieve, rollout
+
+    try:
+        _, library, _ = checkpoint_lib.load_checkpoint(checkpoint)
+    except (OSError, ValueError) as e:
+        _fail(str(e))
+    scenario_set = _read_set(scenarios)
+    cfg = r2check.R2CheckConfig(rollout=rollout.RolloutConfig(batch_size=batch_size),
+                                retrieval=retrieve.RetrievalConfig(mode=mode.value))
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=console, transient=True) as progress:
+        task = progress.add_task(f"R² check ({mode.value})", total=len(scenario_set))
+        result = r2check.r2check(scenario_set.scenarios, evaluation.road_maps_for(scenario_set), str(checkpoint), cfg,
+                                 workers=workers, on_chunk=lambda n: progress.advance(task, n))
+    r2check.write(result, out, library)
+    _print_r2(result.summary, f"{checkpoint.name} · {scenarios.name} · mode {mode.value}")
+    console.print(f"wrote {out}/ (rollout_steps, rollout_events, mined_frames, targets, resim .parquet; "
+                  "samples.npz, anchors.npz, summary.json)")
+
+
+def _pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.1f} %"
+
+
+def _print_r2(s: dict, title: str) -> None:
+    t = Table(title=f"mined frames by reason · {title}")
+    for c in ("reason", "frames", "as primary", "discarded", "discarded %"):
+        t.add_column(c, justify="left" if c == "reason" else "right")
+    for name, r in s["by_reason"].items():
+        t.add_row(name, str(r["frames"]), str(r["primary"]), str(r["discarded"]), _pct(r["discarded_fraction"]))
+    t.add_row("[bold]all[/bold]", str(s["mined"]), str(s["mined"]), str(s["discarded"]), _pct(s["discarded_fraction"]))
+    out_console.print(t)
+    t = Table(title="mined frames by class (METHOD.md §5.1)")
+    for c in ("class", "frames", "kept", "discarded"):
+        t.add_column(c, justify="left" if c == "class" else "right")
+    for name, r in s["by_class"].items():
+        t.add_row(name, str(r["frames"]), str(r["kept"]), str(r["frames"] - r["kept"]))
+    out_console.print(t)
+    t = Table(title="unrecoverable (discarded) by reason")
+    t.add_column("reason")
+    t.add_column("frames", justify="right")
+    t.add_column("of mined", justify="right")
+    for k, v in s["unrecoverable"].items():
+        t.add_row(k, str(v), _pct(v / s["mined"] if s["mined"] else None))
+    out_console.print(t)
+    t = Table(title=f"re-simulated {s['horizon_steps'] / 10:.0f} s from each kept mined state (LQR, NR)")
+    for c in ("frames", "plan held", "collision", "off-road", "either"):
+        t.add_column(c, justify="left" if c in ("frames", "plan held") else "right")
+    for group, rows in [("all", s["resim"])] + [(k, v) for k, v in s["resim_by_reason"].items() if v["frames"]]:
+        for who, label in (("target", "retrieved target"), ("own", "policy's own choice")):
+            r = rows[who]
+            t.add_row(f"{group} ({rows['frames']})" if who == "target" else "", label, _pct(r["collision"]),
+                      _pct(r["off_road"]), _pct(r["failure"]))
+    out_console.print(t)
+
+
+class Preset(str, enum.Enum):
+    tiny = "tiny"
+    cpu = "cpu"
+    paper = "paper"
+
+
+@app.command()
+def pretrain(
+    scenarios: Annotated[pathlib.Path, typer.Option(help="Training scenario set folder (FORMAT.md).")],
+    out: Annotated[pathlib.Path, typer.Option(help="Folder for anchors.npz, planner.pt, pretrain.json.")],
+    preset: Annotated[Preset, typer.Option(help="Model size and anchor count K (tiny = tests).")] = Preset.cpu,
+    val_scenarios: Annotated[Optional[pathlib.Path], typer.Option(
+        help="Validation set: its loss and the checkpoint's closed-loop NR score (default: the loss on "
+             "held-out training scenarios, no closed loop).")] = None,
+    epochs: Annotated[int, typer.Option(min=1, help="Passes over the samples (METHOD.md: 30).")] = 30,
+    max_steps: Annotated[Optional[int], typer.Option(min=1, help="Stop after this many optimiser steps.")] = None,
+    stride: Annotated[int, typer.Option(min=1, help="Simulation steps between expert samples.")] = 5,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the library, initialisation and batches.")] = 0,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes for sampling and evaluation.")] = 1,
+) -> None:
+    """Pretrain the base policy on expert states: anchor library, samples, training (METHOD.md §3)."""
+    from r2lpl.model import train as train_lib
+
+    train_set = _read_set(scenarios)
+    val_set = None
+    if val_scenarios:  # the same folder is read once: its maps are then built once
+        same = val_scenarios.resolve() == scenarios.resolve()
+        val_set = train_set if same else _read_set(val_scenarios)
+    cfg = train_lib.TrainConfig(epochs=epochs, max_steps=max_steps, seed=seed)
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
+                  transient=True) as progress:
+        def on_stage(name: str, total: int):
+            task = progress.add_task(name.replace("_", " "), total=total, info="scenarios")
+            return lambda n: progress.advance(task, n)
+
+        train_task = None
+
+        def on_progress(p: dict) -> None:
+            nonlocal train_task
+            if train_task is None:
+                train_task = progress.add_task("train", total=p["total_steps"], info="")
+            progress.update(train_task, completed=p["step"],
+                            info=f"loss {p['loss']:.3f} · {p['samples_per_s']:.0f} samples/s")
+
+        try:
+            figures = train_lib.pretrain_from_scenarios(train_set, val_set, preset.value, out, cfg, stride,
+                                                        workers, on_stage=on_stage, on_progress=on_progress)
+        except ValueError as e:
+            _fail(str(e))
+        if val_set is not None:
+            figures["closed_loop"] = _closed_loop_nr(val_set, out / "planner.pt", workers, progress)
+    train_lib.write_report(figures, out / "pretrain.json")
+    t = figures["train"]
+    table = Table(title=f"pretrain · {preset.value} · {scenarios}")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    table.add_row("anchors K", str(figures["library"]["k"]))
+    table.add_row("training samples (with a positive)", f"{t['num_samples']} (+{t['num_skipped']} without)")
+    table.add_row("expert samples / s", f"{figures['train_samples']['samples_per_s']:.1f}")
+    table.add_row("steps · epochs", f"{t['steps']} · {t['epochs']:.2f}")
+    table.add_row("training samples / s", f"{t['samples_per_s']:.1f}")
+    table.add_row("train loss · top-1", f"{t['train_loss']:.4f} · {t['train_top1']:.3f}")
+    if t["val_loss"] is not None:
+        table.add_row(f"validation loss · top-1 ({figures['validation']})",
+                      f"{t['val_loss']:.4f} · {t['val_top1']:.3f}")
+    if "closed_loop" in figures:
+        table.add_row("[bold]closed-loop NR score[/bold] (× 100)", f"[bold]{figures['closed_loop']['score']:.2f}[/bold]")
+    out_console.print(table)
+    console.print(f"wrote {out / 'anchors.npz'}, {out / 'planner.pt'} and {out / 'pretrain.json'}")
+
+
+def _closed_loop_nr(scenario_set, checkpoint: pathlib.Path, workers: int, progress: Progress) -> dict:
+    """The checkpoint's NR benchmark summary (LQR controller, log agents) on a scenario set."""
+    from r2lpl.model import policy
+    from r2lpl.sim import evaluation, runner
+
+    import torch
+
+    policy.register()
+    task = progress.add_task("closed loop NR", total=len(scenario_set), info="scenarios")
+    # one intra-op thread: small per-step forwards on a shared CPU ran 27x slower with two
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        result = evaluation.evaluate_set(scenario_set, f"checkpoint:{checkpoint}", runner.SimConfig(),
+                                         workers=workers, on_batch=lambda n: progress.advance(task, n))
+    finally:
+        torch.set_num_threads(threads)
+    return result.summary
+
+
+flow_app = typer.Typer(help="Run a pipeline flow (Prefect) against a store: scenarios, evaluate, pretrain.",
+                       no_args_is_help=True)
+app.add_typer(flow_app, name="flow")
+StoreOpt = Annotated[Optional[pathlib.Path], typer.Option(
+    "--store", envvar="R2LPL_STORE", help="Store folder (catalog + artifacts); default ./runs.")]
+ConfigOpt = Annotated[Optional[pathlib.Path], typer.Option(help="Run config, YAML or JSON (r2lpl.pipeline.config).")]
+PresetOpt = Annotated[Optional[str], typer.Option(help="tiny | cpu | paper (default: the file's, else cpu).")]
+RunOpt = Annotated[str, typer.Option(help="Run id: the store folder the run writes under.")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override: section.field=value (repeatable).")]
+DaskOpt = Annotated[Optional[str], typer.Option(help="tcp://HOST:PORT of a Dask scheduler (runner = dask).")]
+
+
+def _flow(name: str, **params) -> None:
+    import json
+
+    from r2lpl.pipeline import config as config_lib
+    from r2lpl.pipeline import flows
+
+    try:  # config errors are the user's: one line, before Prefect starts anything
+        config_lib.load_config(params["config"], preset=params["preset"], overrides=params["overrides"] or [])
+    except config_lib.ConfigError as e:
+        _fail(str(e))
+    params = {k: (str(v) if isinstance(v, pathlib.Path) else v) for k, v in params.items()}
+    result = getattr(flows, name)(**params)
+    out_console.print_json(json.dumps(result))
+
+
+@flow_app.command("scenarios")
+def flow_scenarios(store: StoreOpt = None, config: ConfigOpt = None, preset: PresetOpt = None,
+                   run: RunOpt = "default", set_: SetOpt = None, dask_address: DaskOpt = None) -> None:
+    """Generate (or copy in) the run's scenario set and register it in the catalog."""
+    _flow("scenarios", run=run, store=store, config=config, preset=preset, overrides=set_, dask_address=dask_address)
+
+
+@flow_app.command("evaluate")
+def flow_evaluate(store: StoreOpt = None, config: ConfigOpt = None, preset: PresetOpt = None,
+                  run: RunOpt = "default", round_: Annotated[int, typer.Option("--round", min=0)] = 0,
+                  set_: SetOpt = None, dask_address: DaskOpt = None) -> None:
+    """Sharded closed-loop evaluation; completed shards are reused on a re-run."""
+    _flow("evaluate", run=run, store=store, config=config, preset=preset, round=round_, overrides=set_,
+          dask_address=dask_address)
+
+
+@flow_app.command("pretrain")
+def flow_pretrain(store: StoreOpt = None, config: ConfigOpt = None, preset: PresetOpt = None,
+                  run: RunOpt = "default", set_: SetOpt = None, dask_address: DaskOpt = None) -> None:
+    """Anchors, expert samples and imitation pretraining of the base planner."""
+    _flow("pretrain", run=run, store=store, config=config, preset=preset, overrides=set_, dask_address=dask_address)
+
+
+@flow_app.command("rocl")
+def flow_rocl(store: StoreOpt = None, config: ConfigOpt = None, preset: PresetOpt = None,
+              run: RunOpt = "default", round_: Annotated[int, typer.Option("--round", min=1)] = 1,
+              set_: SetOpt = None, dask_address: DaskOpt = None) -> None:
+    """One ROCL round (rollout, mine, retrieve, train, memory, evaluate) from round r-1's outputs."""
+    _flow("rocl_round", run=run, store=store, config=config, preset=preset, round=round_, overrides=set_,
+          dask_address=dask_address)
+
+
+@flow_app.command("rocl-loop")
+def flow_rocl_loop(store: StoreOpt = None, config: ConfigOpt = None, preset: PresetOpt = None,
+                   run: RunOpt = "default", rounds: Annotated[Optional[int], typer.Option(
+                       min=1, help="Last round R (default: rocl.rounds).")] = None,
+                   set_: SetOpt = None, dask_address: DaskOpt = None) -> None:
+    """Rounds 1..R; complete rounds are reused from the catalog."""
+    _flow("rocl_loop", run=run, store=store, config=config, preset=preset, rounds=rounds, overrides=set_,
+          dask_address=dask_address)
+
+
+@app.command("report")
+def report_cmd(
+    run: Annotated[str, typer.Option(help="Run id to report.")],
+    out: Annotated[pathlib.Path, typer.Option(help="HTML file to write (one self-contained page).")] = pathlib.Path(
+        "report.html"),
+    store: StoreOpt = None,
+    compare: Annotated[Optional[list[str]], typer.Option(
+        help="Runs for the variants table (repeatable); default: runs sharing RUN's prefix.")] = None,
+) -> None:
+    """An HTML report of a run's ROCL rounds: curves, tables, data evolution, worst scenarios."""
+    from r2lpl.pipeline import report
+    from r2lpl.storage import catalog as catalog_lib
+
+    try:
+        path = report.write_report(store or pathlib.Path("runs"), run, out, compare)
+    except (report.ReportError, catalog_lib.CatalogError) as e:
+        _fail(str(e))
+    console.print(f"wrote {path}")
+
+
+def _sql_cell(value) -> str:
+    from rich.markup import escape
+
+    if value is None:
+        return "[dim]NULL[/dim]"
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return escape(str(value))  # a list prints as "[1, 2]", which rich would read as markup
+
+
+@app.command("sql")
+def sql(
+    query: Annotated[str, typer.Argument(help="SQL over the catalog tables (runs, artifacts, stage_runs) and "
+                                              "views (rollout_steps, …, memory, metrics, scores). Read-only.")],
+    store: Annotated[Optional[pathlib.Path], typer.Option(
+        "--store", envvar="R2LPL_STORE", help="Store folder holding catalog.duckdb; default ./runs.")] = None,
+    as_csv: Annotated[bool, typer.Option("--csv", help="Print all rows as CSV.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print all rows as a JSON array of objects.")] = False,
+    max_rows: Annotated[int, typer.Option(min=1, help="Rows shown in the table view.")] = 100,
+) -> None:
+    """Query a store's catalog read-only and print a table (docs/sql_examples.md has examples)."""
+    from r2lpl.storage import catalog as catalog_lib
+
+    if as_csv and as_json:
+        _fail("choose one of --csv and --json")
+    try:
+        result = catalog_lib.Catalog(store or pathlib.Path("runs")).query(query, read_only=True)
+    except catalog_lib.CatalogError as e:
+        from rich.markup import escape
+
+        # One line however narrow the terminal, and SQL's brackets are not rich markup.
+        console.print(f"[red]error:[/red] {escape(str(e))}", soft_wrap=True)
+        raise typer.Exit(2)
+    if as_csv:
+        typer.echo(catalog_lib.to_csv(result), nl=False)
+        return
+    if as_json:
+        typer.echo(catalog_lib.to_json(result))
+        return
+    table = Table(caption=f"{result.num_rows} row{'s' * (result.num_rows != 1)}"
+                          + (f", first {max_rows} shown (--csv / --json print all)" if result.num_rows > max_rows else ""))
+    for field in result.schema:
+        table.add_column(field.name, justify="right" if _sql_numeric(field.type) else "left", overflow="fold")
+    for row in zip(*(col.to_pylist() for col in result.slice(0, max_rows).columns)):
+        table.add_row(*(_sql_cell(v) for v in row))
+    out_console.print(table)
+
+
+def _sql_numeric(t) -> bool:
+    import pyarrow as pa
+
+    return pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_decimal(t)
 
 
 def main() -> None:

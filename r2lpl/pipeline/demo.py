@@ -1,83 +1,126 @@
-"""`make demo`: the embedded synthetic default, end to end, on a small budget.
+"""`make demo`: R²LPL end to end on the embedded synthetic benchmark, on a small budget.
 
-Today this is the benchmark half of the product (the R²LPL rounds plug in after it):
-1. generate a small synthetic benchmark (every scenario type),
-2. evaluate the expert's log replay and the rule-based planners, NR and R,
-3. print the table (score and the papers' metric columns) and draw one scenario.
+1. a local Prefect server on 127.0.0.1 (a free port; SQLite under ``<store>/.prefect``, analytics
+   and telemetry off), started here and stopped by pid at the end;
+2. the `rocl` loop flow, in this process, with the ``demo`` preset (pipeline.config): it
+   generates the rounds' set (synth-hard, one per type) and the pretraining set (synth-train),
+   pretrains the base pi_0 (round 0, with the expert's score beside it), then runs R rounds
+   (rollout → mine → retrieve → train → memory update → evaluate NR and R);
+3. prints the round table (score and the five metric columns per round, the paper's Table II)
+   from the catalog, and writes the report page (pipeline.report).
+
+The same code runs bigger: ``--preset cpu`` or ``--set section.field=value`` (e.g.
+``--set scenarios.num=4 --set rocl.rounds=5``); a re-run with the same store reuses every
+complete stage, so an interrupted demo goes on where it stopped.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import os
 import pathlib
+import socket
+import sys
 import time
 
-import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from r2lpl.sim import evaluation, planners, render, runner
-from r2lpl.sim import format as fmt
-from r2lpl.sim.synthetic import splits
-
-PLANNERS = ("log-replay", "pdm", "idm", "constant-velocity")
-# The papers' per-metric columns (METRICS.md: collisions, TTC, drivable, comfort, progress).
-COLUMNS = (
-    ("no_ego_at_fault_collisions", "collisions"),
-    ("time_to_collision_within_bound", "TTC"),
-    ("drivable_area_compliance", "drivable"),
-    ("ego_is_comfortable", "comfort"),
-    ("ego_progress_along_expert_route", "progress"),
-)
+DEFAULT_STORE = pathlib.Path("runs")
+RUN = "demo"
 
 
-def main(argv: list[str] | None = None) -> None:
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(store: pathlib.Path) -> tuple[object, dict[str, str]]:
+    """A Prefect server for this process only (no UI); returns (process, the environment it needs)."""
+    from r2lpl.pipeline import serve
+
+    port = _free_port()
+    env = serve.prefect_env(store, port, ui=False)
+    home = pathlib.Path(env["PREFECT_HOME"])
+    home.mkdir(parents=True, exist_ok=True)
+    proc = serve._start([serve._prefect(), "server", "start", "--host", "127.0.0.1", "--port", str(port)], env,
+                        home / "demo-server.log")
+    try:
+        serve.wait_healthy(port, proc, home / "demo-server.log")
+    except BaseException:
+        serve.stop_pid(proc.pid)
+        raise
+    return proc, env
+
+
+def round_table(store: pathlib.Path, run: str) -> tuple[Table, list[dict]]:
+    """Table II from the catalog: per split x protocol and round, the policy's score and metrics."""
+    from r2lpl.pipeline import report
+    from r2lpl.storage import catalog as catalog_lib
+
+    cat = catalog_lib.Catalog(store)
+    info = report.run_info(cat, run)
+    policy = report.policy_scores(cat, run)
+    expert = {(e["split"], e["protocol"]): e["score"] for e in report.expert_scores(cat, run, info.expert)}
+    table = Table(title=f"R²LPL ({info.variant}) · run {run} · score per round (round 0 = the pretrained base)")
+    for name in ("split", "protocol", "round", "score", "Δ base") + tuple(h for _, h in report.METRIC_COLUMNS):
+        table.add_column(name, justify="left" if name in ("split", "protocol") else "right")
+    out = []
+    for split, protocol in sorted({(r["split"], r["protocol"]) for r in policy}):
+        for r in report.round_table_rows(policy, split, protocol):
+            out.append({"split": split, "protocol": protocol, **r})
+            table.add_row(split, protocol, str(r["round"]), f"{r['score']:.2f}", f"{r['delta']:+.2f}",
+                          *[f"{r[h]:.1f}" for _, h in report.METRIC_COLUMNS])
+        if (split, protocol) in expert:
+            table.add_row(split, protocol, "expert", f"{expert[(split, protocol)]:.2f}", "", *[""] * 5,
+                          style="dim")
+    return table, out
+
+
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/demo"))
-    ap.add_argument("--split", default="synth-random")
-    ap.add_argument("--num", type=int, default=1, help="scenarios per type")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--store", type=pathlib.Path, default=DEFAULT_STORE, help="store folder (./runs)")
+    ap.add_argument("--run", default=RUN)
+    ap.add_argument("--preset", default="demo", help="run config preset (demo | tiny | cpu | paper)")
+    ap.add_argument("--rounds", type=int, default=None, help="R (default: the preset's rocl.rounds)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="section.field=value")
+    ap.add_argument("--report", type=pathlib.Path, default=None, help="report page (default <store>/<run>/report.html)")
     args = ap.parse_args(argv)
-    console = Console(width=110)
+    console = Console(width=120)
+    store = args.store.expanduser().resolve()
+    store.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
-    scen_dir = args.out / "scenarios" / args.split
-    console.print(f"[bold]1. generate[/bold] {args.split}: {args.num} per type → {scen_dir}")
-    scenario_set = splits.generate_split(args.split, num=args.num, seed=args.seed, workers=args.workers)
-    fmt.write_scenario_set(scenario_set, scen_dir)
-    scenario_set, _ = fmt.read_scenario_set(scen_dir)
+    from r2lpl.pipeline import config as config_lib, serve
 
-    console.print(f"[bold]2. evaluate[/bold] {', '.join(PLANNERS)}, NR and R")
-    rows = []
-    for planner in PLANNERS:
-        for agents, protocol in (("log", "NR"), ("idm", "R")):
-            res = evaluation.evaluate_set(scenario_set, planner, runner.SimConfig(controller="lqr", agents=agents),
-                                          workers=args.workers)
-            res.write(args.out / "eval" / f"{planner}-{protocol}")
-            rows.append((planner, protocol, res.summary))
+    try:
+        cfg = config_lib.load_config(preset=args.preset, overrides=args.overrides)
+    except config_lib.ConfigError as e:
+        console.print(f"[red]error:[/red] {e}")
+        return 2
+    rounds = args.rounds or cfg.rocl.rounds
+    console.print(f"[bold]1. Prefect server[/bold] on 127.0.0.1 (home {store / '.prefect'})")
+    server, env = start_server(store)
+    try:
+        os.environ.update(env)  # before Prefect is imported: the flow runs against this server
+        from r2lpl.pipeline import flows, report
 
-    table = Table(title=f"{args.split} · {len(scenario_set)} scenarios · lqr controller")
-    for name in ("planner", "protocol", "score") + tuple(c for _, c in COLUMNS):
-        table.add_column(name, justify="left" if name in ("planner", "protocol") else "right")
-    for planner, protocol, s in rows:
-        table.add_row(planner, protocol, f"{s['score']:.2f}", *[f"{s['metrics'][m]:.3f}" for m, _ in COLUMNS])
-    console.print(table)
-    summary = {f"{p}/{pr}": s for p, pr, s in rows}
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
-
-    console.print("[bold]3. render[/bold] one scenario with the pdm planner's drive")
-    scenario = scenario_set.scenarios[0]
-    road_maps = evaluation.road_maps_for(scenario_set)
-    sim = runner.simulate(runner.make_batch([scenario], road_maps), planners.make_planner("pdm"))
-    keep = sim.simulated[0]
-    drive = np.stack([sim.ego.x[0, 0, keep], sim.ego.y[0, 0, keep], sim.ego.heading[0, 0, keep]], -1)
-    picture = args.out / f"{scenario.scenario_id}.png"
-    render.render_scenario(scenario, road_maps[scenario.map_id], picture, rollout=drive,
-                           rollout_label=f"pdm (score {sim.metrics.score[0]:.2f})")
-    console.print(f"wrote {args.out / 'summary.json'} and {picture} in {time.perf_counter() - t0:.0f} s")
+        console.print(f"[bold]2. rocl loop[/bold]: preset {args.preset}, variant {cfg.rocl.variant}, {rounds} rounds "
+                      f"on {cfg.scenarios.set_name} (pretraining on {cfg.pretrain.scenarios.set_name}) → {store}")
+        flows.rocl_loop(run=args.run, store=str(store), preset=args.preset, rounds=rounds, overrides=args.overrides)
+        elapsed = time.perf_counter() - t0
+        table, _ = round_table(store, args.run)
+        console.print(table)
+        out = report.write_report(store, args.run, args.report or store / args.run / "report.html")
+        console.print(f"[bold]3. report[/bold] {out}")
+        console.print(f"demo done in {elapsed:.0f} s (rounds) / {time.perf_counter() - t0:.0f} s (all); "
+                      f"query it: r2lpl sql --store {store} \"SELECT round, split, protocol, score FROM scores "
+                      f"WHERE run = '{args.run}' ORDER BY ALL\"")
+    finally:
+        serve.stop_pid(server.pid)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -86,22 +86,32 @@ def summarise(table: pa.Table) -> dict:
 
 
 def _simulate_chunk(scenarios: list[types.Scenario], maps: dict[str, types.MapData],
-                    planner_name: str, cfg: runner.SimConfig) -> pa.Table:
+                    planner_name: str, cfg: runner.SimConfig, mcap_dir: str | None = None) -> pa.Table:
     road_maps = road_maps_for(types.ScenarioSet(scenarios, maps))
     planner = planners_lib.make_planner(planner_name)
     res = runner.simulate(runner.make_batch(scenarios, road_maps), planner, cfg)
+    if mcap_dir is not None:  # written here, inside the worker: results never cross processes
+        from r2lpl.sim import mcap_export
+
+        mcap_export.write_drive_logs(res, mcap_dir, metadata={
+            "planner": planner_name, "controller": cfg.controller, "agents": cfg.agents})
     return metric_rows([res])
 
 
 def evaluate_set(scenario_set: types.ScenarioSet, planner_name: str,
                  cfg: runner.SimConfig = runner.SimConfig(), batch_size: int = DEFAULT_BATCH_SIZE,
-                 workers: int = 1, on_batch: Callable[[int], None] | None = None) -> EvaluationResult:
+                 workers: int = 1, on_batch: Callable[[int], None] | None = None,
+                 mcap_dir: str | os.PathLike | None = None) -> EvaluationResult:
     """Simulate every scenario of the set with one planner; rows come back in the set's order.
 
     Batches are formed per map so that one batch shares one RoadMap. With ``workers > 1``
-    batches run in worker processes.
+    batches run in worker processes. With ``mcap_dir`` every scenario's drive (plans
+    recorded) is written there as ``<scenario_id>.mcap`` (sim.mcap_export).
     """
     planners_lib.make_planner(planner_name)  # fail fast on a bad name, before any work
+    if mcap_dir is not None:
+        mcap_dir = str(mcap_dir)
+        cfg = dataclasses.replace(cfg, record_plans=True)
     chunks: list[list[types.Scenario]] = []
     by_map: dict[str, list[types.Scenario]] = {}
     for s in scenario_set.scenarios:
@@ -111,14 +121,15 @@ def evaluate_set(scenario_set: types.ScenarioSet, planner_name: str,
     tables: list[pa.Table | None] = [None] * len(chunks)
     if workers <= 1:
         for i, c in enumerate(chunks):
-            tables[i] = _simulate_chunk(c, {c[0].map_id: scenario_set.maps[c[0].map_id]}, planner_name, cfg)
+            tables[i] = _simulate_chunk(c, {c[0].map_id: scenario_set.maps[c[0].map_id]}, planner_name, cfg,
+                                        mcap_dir)
             if on_batch:
                 on_batch(len(c))
     else:
         ctx = multiprocessing.get_context("fork")
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
             futures = {pool.submit(_simulate_chunk, c, {c[0].map_id: scenario_set.maps[c[0].map_id]},
-                                   planner_name, cfg): i for i, c in enumerate(chunks)}
+                                   planner_name, cfg, mcap_dir): i for i, c in enumerate(chunks)}
             for fut in concurrent.futures.as_completed(futures):
                 i = futures[fut]
                 tables[i] = fut.result()

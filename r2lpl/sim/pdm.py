@@ -26,7 +26,12 @@ Differences from tuplan_garage, each on purpose:
 - Q is METRICS.md's (our metric functions); ties go to the faster proposal, PDM's argmax to
   the first (the slowest on the centreline);
 - where every proposal has Q = 0, see `select_proposals` (PDM instead brakes when the best
-  proposal's at-fault collision is <= 2 s away at <= 5 m/s, else drives the argmax).
+  proposal's at-fault collision is <= 2 s away at <= 5 m/s, else drives the argmax);
+- the plan starts with a pose now on its path, shifted to correct the ego's lateral error
+  (`with_pose_now`): our LQR tracker (the devkit's law) takes its reference now from the plan
+  and otherwise from the ego's own pose, so a plan that starts beside the ego is never steered
+  back to, and its light lateral weight cuts tight junction turns. Without it ``pdm`` left the
+  road in 20 of 20 synth-random right turns (score 0.0); with it, 90.3.
 """
 
 from __future__ import annotations
@@ -61,6 +66,7 @@ class PDMConfig:
     path_spacing_m: float = paths_lib.PATH_SPACING_M  # [m]
     emergency_decel_mps2: float = 4.0  # [m/s^2] stop profile, inside the comfort bound 4.05
     refit_each_step: bool = False  # True: controller.track refits the plan at every step
+    pose_now: bool = True  # plans start with a pose now on the path (`with_pose_now`)
     scorer: scorer.ScorerConfig = scorer.ScorerConfig()
 
     @property
@@ -432,7 +438,38 @@ class PDMPlanner:
         stop = s0[best_rows] + stopping_travel(v0[:, 0], self.times_s, cfg.emergency_decel_mps2)
         s = np.where(brake[:, None], stop, s)
         self.last_scores = result
-        return planners.PlannedTrajectory(rear_axle_poses(path, best_rows[:, 0], s), self.times_s.copy())
+        plan = planners.PlannedTrajectory(rear_axle_poses(path, best_rows[:, 0], s), self.times_s.copy())
+        return with_pose_now(plan, st) if cfg.pose_now else plan
+
+
+def with_pose_now(plan: planners.PlannedTrajectory, ego_state: np.ndarray) -> planners.PlannedTrajectory:
+    """The plan with a pose at t = 0 on its path (extrapolated back from its first two poses),
+    moved away from the ego by `lateral_gain_boost` x the ego's offset from it.
+
+    The tracker takes its reference now from a plan's pose at t = 0 and otherwise from the
+    ego's own pose, which zeroes the lateral error: a plan that starts beside the ego (as PDM's,
+    from the ego's projection on its path) is then never steered back to (on a 20 m bend the ego
+    drifts 2.4 m; with this pose, 0.6 m). The devkit's planners include the state now. The
+    tracker's lateral weight is light (q 1 against 10 on heading): at turning speeds it cuts a
+    junction's right turn by ~1.2-1.5 m; the boost (up to 3x the error below 4 m/s, none from
+    7 m/s) halves that without unsettling it at speed.
+    """
+    times = np.asarray(plan.times_s)
+    if times[0] <= 1e-9:
+        return plan
+    p = plan.poses
+    dt0 = times[0] / max(times[1] - times[0], 1e-9)
+    now = p[:, 0] - dt0 * (p[:, 1] - p[:, 0])
+    now[:, 2] = p[:, 0, 2] - dt0 * types.wrap_angle(p[:, 1, 2] - p[:, 0, 2])
+    n = np.stack([-np.sin(now[:, 2]), np.cos(now[:, 2])], -1)
+    lateral = np.sum((ego_state[:, :2] - now[:, :2]) * n, -1)
+    now[:, :2] -= (lateral_gain_boost(ego_state[:, 3]) * lateral)[:, None] * n
+    return planners.PlannedTrajectory(np.concatenate([now[:, None], p], 1), np.r_[0.0, times])
+
+
+def lateral_gain_boost(speed_mps: np.ndarray) -> np.ndarray:
+    """Extra multiple of the lateral error shown to the tracker: 2 up to 4 m/s, 0 from 7 m/s."""
+    return np.clip(2.0 * (7.0 - np.asarray(speed_mps)) / 3.0, 0.0, 2.0)
 
 
 def register(planners_registry: dict[str, Callable[[], Any]]) -> None:

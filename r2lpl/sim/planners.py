@@ -290,6 +290,7 @@ def make_planner(name: str) -> Planner:
     """A planner by registry name, or ``prefix:ARG`` through PLANNER_PREFIXES."""
     # Planners built on this module register themselves; imported here to avoid a cycle.
     importlib.import_module("r2lpl.sim.pdm").register(PLANNERS)
+    importlib.import_module("r2lpl.model.policy").register()  # checkpoint:PATH
     if name in PLANNERS:
         return PLANNERS[name]()
     prefix, sep, arg = name.partition(":")

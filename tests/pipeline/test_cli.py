@@ -13,7 +13,7 @@ from r2lpl.pipeline import cli
 from r2lpl.sim import format as fmt
 from r2lpl.sim import metrics
 
-from conftest import REAL_DATA
+from real_data import REAL_DATA
 from scenes import straight_set
 
 runner = CliRunner()

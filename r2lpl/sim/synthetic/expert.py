@@ -10,8 +10,8 @@ tracker needs (each item measured on the generator's scenarios):
   ego's place; the generator re-simulates them behind the expert's drive);
 - proposals along the centreline only (LATERAL_OFFSETS_M: PDM's 1 m side-steps leave the
   lane after tight turns, dodging time-to-collision with queued oncoming cars);
-- a pose now (`with_pose_now`): the tracker's reference at t = 0 is otherwise the ego's own
-  pose, so a plan starting beside the ego is never steered back to (2.4 m on a 20 m bend);
+- a pose now (`pdm.with_pose_now`, which ``pdm`` itself now adds to every plan; kept here for
+  the plans it holds between replans);
 - replanning at 5 Hz (REPLAN_EVERY), holding the plan in between (PDM costs ~3 ms a
   scenario-step; with logged futures reacting later costs nothing).
 """
@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from r2lpl.sim import pdm
 from r2lpl.sim import planners as planners_lib
 from r2lpl.sim import types
 
@@ -73,10 +74,10 @@ class LoggedFutures:
             times = last.times_s - (obs.step - step) * obs.dt
             keep = times > 1e-9
             plan = planners_lib.PlannedTrajectory(last.poses[:, keep], times[keep])
-            return with_pose_now(plan, obs.ego_state) if self.pose_now else plan
+            return pdm.with_pose_now(plan, obs.ego_state) if self.pose_now else plan
         plan = self._plan(obs)
         self._last = (obs.step, plan)
-        return with_pose_now(plan, obs.ego_state) if self.pose_now else plan
+        return pdm.with_pose_now(plan, obs.ego_state) if self.pose_now else plan
 
     def _plan(self, obs: planners_lib.Observation) -> planners_lib.PlannedTrajectory:
         future = getattr(obs, "objects_future", None)
@@ -93,36 +94,6 @@ class LoggedFutures:
                     np.abs(rel["dh"]) < FOLLOWER_HEADING_RAD) & future.valid[..., 0]
                 future = dataclasses.replace(future, valid=future.valid & ~behind[..., None])
         return self.inner.plan(_ObservationWithFutures(obs, future))
-
-
-def with_pose_now(plan: planners_lib.PlannedTrajectory, ego_state: np.ndarray) -> planners_lib.PlannedTrajectory:
-    """The plan with a pose at t = 0 on its path (extrapolated back from its first two poses),
-    moved away from the ego by `lateral_gain_boost` x the ego's offset from it.
-
-    The tracker takes its reference now from a plan's pose at t = 0 and otherwise from the
-    ego's own pose, which zeroes the lateral error: a plan that starts beside the ego (as PDM's,
-    from the ego's projection on its path) is then never steered back to (on a 20 m bend the ego
-    drifts 2.4 m; with this pose, 0.6 m). The devkit's planners include the state now. The
-    tracker's lateral weight is light (q 1 against 10 on heading): at turning speeds it cuts a
-    junction's right turn by ~1.2-1.5 m; the boost (up to 3x the error below 4 m/s, none from
-    7 m/s) halves that without unsettling it at speed.
-    """
-    times = np.asarray(plan.times_s)
-    if times[0] <= 1e-9:
-        return plan
-    p = plan.poses
-    dt0 = times[0] / max(times[1] - times[0], 1e-9)
-    now = p[:, 0] - dt0 * (p[:, 1] - p[:, 0])
-    now[:, 2] = p[:, 0, 2] - dt0 * types.wrap_angle(p[:, 1, 2] - p[:, 0, 2])
-    n = np.stack([-np.sin(now[:, 2]), np.cos(now[:, 2])], -1)
-    lateral = np.sum((ego_state[:, :2] - now[:, :2]) * n, -1)
-    now[:, :2] -= (lateral_gain_boost(ego_state[:, 3]) * lateral)[:, None] * n
-    return planners_lib.PlannedTrajectory(np.concatenate([now[:, None], p], 1), np.r_[0.0, times])
-
-
-def lateral_gain_boost(speed_mps: np.ndarray) -> np.ndarray:
-    """Extra multiple of the lateral error shown to the tracker: 2 up to 4 m/s, 0 from 7 m/s."""
-    return np.clip(2.0 * (7.0 - np.asarray(speed_mps)) / 3.0, 0.0, 2.0)
 
 
 def _relative_now(obs: planners_lib.Observation, future: types.Trajectory) -> dict[str, np.ndarray]:
@@ -144,8 +115,6 @@ def make_planner(name: str) -> planners_lib.Planner:
 
 def expert_planner() -> planners_lib.Planner:
     """The generator's expert (see the module docstring)."""
-    from r2lpl.sim import pdm
-
     cfg = dataclasses.replace(pdm.PDMConfig(), lateral_offsets_m=LATERAL_OFFSETS_M, speed_fractions=SPEED_FRACTIONS)
     return LoggedFutures(pdm.PDMPlanner(cfg, privileged=True), LENGTH_MARGIN_M, drop_followers=True,
                          pose_now=True, replan_every=REPLAN_EVERY)

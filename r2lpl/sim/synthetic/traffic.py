@@ -24,10 +24,11 @@ One step (array code over B worlds x F vehicle slots):
 Slot 0 of every world is the ego. In the first pass (no ego drive yet) it is a *ghost*: an
 IDM driver on the ego's path that others follow and yield to, used to time events relative to
 where the ego will be (and so that no first-pass vehicle drives through the ego's place).
-In the second pass it is the expert's actual
-drive, visible to everyone, and every vehicle replays its first-pass state (``pinned``) until
-the ego or an already re-simulated vehicle becomes its leader or its right-of-way partner;
-from then on it is simulated (so nobody ignores the ego's drive, and nothing else changes).
+In the second pass it is the expert's actual drive, visible to everyone, and every vehicle
+replays its first-pass state (``pinned``) until the ego or an already re-simulated vehicle
+becomes its leader or its right-of-way partner; from then on it is simulated (so nobody
+ignores the ego's drive, and nothing else changes). The arrays of a batch live in `batch`,
+the decisions (IDM, right of way, lane changes, walking) in `behaviour`.
 """
 
 from __future__ import annotations

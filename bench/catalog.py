@@ -1,0 +1,85 @@
+"""Milliseconds of catalog bookkeeping per artifact: one `Catalog.register_artifact` call, each in
+its own short session as the pipeline makes them (attach the file, insert, detach with its
+checkpoint), on a catalog already holding --prefill artifacts (goal: <= 5 ms median). The
+view side is timed too: one `Catalog.query` over a view of --files Parquet files."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+
+import pyarrow as pa
+
+import _common
+
+_common.single_core()
+
+from r2lpl.storage import catalog as catalog_lib, resume, schemas, store as store_lib  # noqa: E402
+
+
+def fsync_ms(folder: str, repeats: int = 50) -> float:
+    """Median cost of a 4 KiB write + fsync on the same disk: the floor of any durable commit, so
+    the figure can be read on a busy machine (a registration needs about one or two)."""
+    times = []
+    with open(f"{folder}/fsync.probe", "wb") as f:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            f.write(b"x" * 4096)
+            f.flush()
+            os.fsync(f.fileno())
+            times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--registrations", type=int, default=300, help="timed register_artifact calls")
+    ap.add_argument("--prefill", type=int, default=2000, help="artifacts registered before timing")
+    ap.add_argument("--files", type=int, default=50, help="Parquet files behind the timed view query")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        store = store_lib.Store(tmp)
+        cat = catalog_lib.Catalog(tmp)
+        code = resume.code_version()
+        key = resume.stage_key("rollout", {"bench": True}, [], code)
+        events = schemas.conform("rollout_events", pa.table({
+            "scenario_id": ["s0", "s1"], "scenario_type": ["t", "t"], "step": [3, 7], "event": ["risk", "failure"],
+            "kind": ["ttc", "collision"], "value": [0.8, None], "object_id": ["v1", "v2"]}))
+        files = [store.write_parquet(store.artifact_path("bench", r, "rollout", "rollout_events", s), events)
+                 for r in range(5) for s in range(args.files // 5)]
+        cat.stage_started("bench", 0, "rollout", key)
+        with cat._session(read_only=False) as cur:  # prefill in one go: only the per-call cost is timed
+            cur.execute(f"INSERT INTO {catalog_lib.ALIAS}.artifacts (run, round, stage, shard, name, path, format, "
+                        "sha256, num_rows, num_bytes, key, code_version) SELECT 'old', i % 10, 'rollout', "
+                        "i::VARCHAR, 'rollout_steps', 'old/p' || i, 'parquet', repeat('0', 64), 1, 1, 'k' || i, "
+                        f"'x' FROM range({args.prefill}) t(i)")
+        times_ms = []
+        cpu0 = time.process_time()
+        for i in range(args.registrations):
+            f = files[i % len(files)]
+            t0 = time.perf_counter()
+            cat.register_artifact("bench", i % 5, "rollout", str(i), "rollout_events", f, "parquet", key, code)
+            times_ms.append((time.perf_counter() - t0) * 1e3)
+        cpu_ms = (time.process_time() - cpu0) * 1e3 / args.registrations  # load-independent part
+        query_ms = _common.median_time(
+            lambda: cat.query("SELECT round, count(*) FROM rollout_events GROUP BY round"), repeats=10) * 1e3
+        disk_ms = fsync_ms(tmp)
+        total = cat.query("SELECT count(*) AS n FROM artifacts").column("n")[0].as_py()
+    times_ms.sort()
+    median_ms = statistics.median(times_ms)
+    p90_ms = times_ms[int(0.9 * (len(times_ms) - 1))]
+    print(f"register_artifact: median {median_ms:.2f} ms, p90 {p90_ms:.2f} ms, max {times_ms[-1]:.2f} ms over "
+          f"{args.registrations} calls (catalog ends with {total} artifacts); goal <= 5 ms: "
+          f"{'met' if median_ms <= 5 else 'NOT met'} (ratio {median_ms / 5:.2f})")
+    print(f"CPU time per registration: {cpu_ms:.2f} ms (wall minus this is waiting: disk, other processes)")
+    print(f"disk: write + fsync {disk_ms:.2f} ms (register / fsync = {median_ms / disk_ms:.1f})")
+    print(f"view query over {len(files)} files: {query_ms:.1f} ms (median of 10, views made per session)")
+    _common.emit({"register_ms": round(median_ms, 3), "register_p90_ms": round(p90_ms, 3), "fsync_ms": round(disk_ms, 3), "register_cpu_ms": round(cpu_ms, 3),
+                  "view_query_ms": round(query_ms, 1), "registrations": args.registrations})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,451 @@
+"""One round of lifelong policy learning (METHOD.md §6, LPL): train π_r on the round's targets.
+
+`train_round` minimises
+
+    L = E_{D_r} L_AS + λ_rep E_{M_r} L_AS + λ_DER E_{M_r} L_DER + λ_E E_{D_E^r} L_AS
+
+with D_r the round's new (retrieved) samples, M_r the replay memory (each sample with its
+stored response u_x), D_E^r a deterministic subsample of expert-state samples (the expert
+mix), L_AS the anchor-score loss (METHOD.md §3, `losses.anchor_score_loss`) and L_DER the
+dark-experience replay term (`losses.der_loss`). Per optimiser step: a shuffled batch of the
+epoch's stream D_r ∪ D_E^r (batch 24) and a memory batch of the same size drawn from M_r
+(cycling through a shuffled order, so every memory sample is replayed about equally often);
+one forward over both; AdamW, cosine decay 8e-5 → 1e-5 (code).
+
+It also measures what the memory update needs: every sample's L_AS each time training sees
+it, so h(x) = mean L_AS seen during this round (`RoundTrainResult.difficulty`).
+
+The baselines of METHOD.md §7 are flags of the same loop (`VARIANTS`): no memory (both M_r
+terms off), no DER, no expert mix; R²-style SFT = all three off; expert-log SFT = the expert
+samples themselves as D (`expert_only`). Same inputs + config + seed → the same weights (one
+torch.Generator drives shuffles, the expert subsample, memory draws and negatives).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+
+from r2lpl.model import losses
+from r2lpl.model import samples as samples_lib
+
+SOURCES = ("new", "memory", "expert")  # sample_losses.source values: D_r, M_r, D_E^r
+
+
+@dataclasses.dataclass(frozen=True)
+class LPLConfig:
+    """METHOD.md §6 numbers as defaults (paper, or its code where marked); the rest is ours."""
+
+    lambda_rep: float = 1.0  # λ_rep on E_M L_AS (paper)
+    lambda_der: float = 0.25  # λ_DER on E_M L_DER (paper)
+    eps_d: float = 1.0  # ε_d, DER softmax temperature (paper)
+    expert_mix_ratio: float = 0.25  # |D_E^r| = ratio x |D_r| ... (paper)
+    lambda_e: float = 0.25  # λ_E on E_DE L_AS (paper)
+    expert_cap: int = 20_000  # ... and at most this many expert samples (paper)
+    epochs: int = 20  # per round (paper)
+    batch_size: int = 24  # samples of D_r ∪ D_E^r per step (paper)
+    memory_batch_size: int | None = None  # memory samples per step; None: batch_size (code: the same size)
+    lr: float = 8e-5  # AdamW, cosine from lr ... (code)
+    min_lr: float = 1e-5  # ... to this floor at the last step (code)
+    warmup_steps: int = 0  # linear warm-up steps (ours; the round starts from a trained policy)
+    weight_decay: float = 0.01  # AdamW (code, as pretraining)
+    num_candidates: int = 256  # candidate subset C(s) of L_AS (METHOD.md §3, code: 128-256)
+    eps: float = 1.0  # softmax temperature of q^θ in L_AS
+    lambda_kl: float = 0.1  # λ_KL in L_AS (paper)
+    # variants (METHOD.md §7)
+    use_memory: bool = True  # both M_r terms (replay L_AS and DER); off: no memory
+    use_der: bool = True  # the λ_DER term; off: replay without DER
+    use_expert_mix: bool = True  # the λ_E term; off: no expert mix
+    expert_only: bool = False  # expert-log SFT: the expert samples (<= expert_cap) are D, nothing else
+    seed: int = 0
+    max_steps: int | None = None  # stop after this many optimiser steps (demos, tests)
+    time_budget_s: float | None = None  # stop once training has run this long [s]
+    grad_clip_norm: float | None = 1.0  # gradient-norm clipping, as pretraining (ours)
+    torch_threads: int = 1  # intra-op threads while training (see model.train.TrainConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "num_candidates", "torch_threads", "expert_cap"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"lpl config: {name} must be at least 1, got {getattr(self, name)}")
+        for name in ("memory_batch_size", "max_steps"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"lpl config: {name} must be at least 1 (or null), got {getattr(self, name)}")
+        for name in ("lambda_rep", "lambda_der", "lambda_e", "expert_mix_ratio", "warmup_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"lpl config: {name} must be >= 0, got {getattr(self, name)}")
+        if self.eps <= 0 or self.eps_d <= 0:
+            raise ValueError(f"lpl config: eps and eps_d must be > 0, got {self.eps}, {self.eps_d}")
+
+    @property
+    def memory_batch(self) -> int:
+        return self.batch_size if self.memory_batch_size is None else self.memory_batch_size
+
+    @property
+    def replay_on(self) -> bool:
+        return self.use_memory and not self.expert_only
+
+    @property
+    def der_on(self) -> bool:
+        return self.replay_on and self.use_der
+
+    @property
+    def expert_mix_on(self) -> bool:
+        return self.use_expert_mix and not self.expert_only
+
+    @classmethod
+    def variant(cls, name: str, **fields) -> "LPLConfig":
+        """The METHOD.md §7 configuration ``name`` (a key of VARIANTS), other fields as given."""
+        if name not in VARIANTS:
+            raise ValueError(f"unknown LPL variant {name!r}: choose one of {', '.join(VARIANTS)}")
+        return cls(**{**VARIANTS[name], **fields})
+
+
+_ALL_OFF = {"use_memory": False, "use_der": False, "use_expert_mix": False}
+VARIANTS: dict[str, dict] = {
+    "r2lpl": {},  # R²LPL full
+    "r2lpl-no-expert": {"use_expert_mix": False},  # R²LPL without expert mix
+    "r2lpl-no-der": {"use_der": False},  # replay without DER (ablation)
+    "r2-sft": dict(_ALL_OFF),  # R²-style SFT: R² targets, no memory, no DER, no expert mix
+    "road-sft": dict(_ALL_OFF),  # RoaD-style SFT: the same training on RoaD targets (retrieval mode "road")
+    "expert-sft": {**_ALL_OFF, "expert_only": True},  # expert-log SFT: the expert states only
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class StoredResponse:
+    """u_x of each memory sample (METHOD.md §6): (S, W) anchor ids (-1 padded) and the response
+    values at them (code: the retrieved scores over the <= 256 stored anchors)."""
+
+    anchor_ids: np.ndarray
+    values: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.anchor_ids.shape != self.values.shape or self.anchor_ids.ndim != 2:
+            raise ValueError(f"stored response: anchor_ids {self.anchor_ids.shape} and values "
+                             f"{self.values.shape} must be the same (S, W) shape")
+
+    @classmethod
+    def of_targets(cls, sample_set: samples_lib.SampleSet) -> "StoredResponse":
+        """The code's choice: the stored targets themselves are the response."""
+        return cls(np.asarray(sample_set.target_ids, np.int64), np.asarray(sample_set.target_scores, np.float32))
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleLosses:
+    """Per sample per epoch of the round (what the ``sample_losses`` table holds): ``source``
+    (R,) one of SOURCES, ``index`` (R,) the row in that source's SampleSet (for the expert mix:
+    in the full expert set), ``epoch`` (R,) from 0, ``visits`` (R,) times seen that epoch,
+    ``loss_as`` (R,) mean L_AS over them, ``loss_der`` (R,) mean L_DER (NaN: not a memory
+    sample, or DER off)."""
+
+    source: np.ndarray
+    index: np.ndarray
+    epoch: np.ndarray
+    visits: np.ndarray
+    loss_as: np.ndarray
+    loss_der: np.ndarray
+
+
+@dataclasses.dataclass
+class RoundTrainResult:
+    """What a round's training produced. ``difficulty`` (|D_r|,) h(x) of each new sample = mean
+    L_AS seen during this round: the mean over the epochs that saw it of that epoch's mean L_AS
+    (a new sample is seen once an epoch, so this is the plain mean; a memory sample may be
+    replayed several times an epoch), NaN where it was never seen (no positive target, or a
+    step/time budget stopped the round first); ``visits`` the epochs that saw it;
+    ``memory_difficulty`` / ``memory_visits`` (|M_r|,) the same for the memory samples (NaN:
+    not replayed); ``expert_index`` the rows of the expert set in D_E^r."""
+
+    model: torch.nn.Module
+    difficulty: np.ndarray
+    visits: np.ndarray
+    memory_difficulty: np.ndarray
+    memory_visits: np.ndarray
+    expert_index: np.ndarray
+    sample_losses: SampleLosses
+    history: list[dict]  # per optimiser step: step, epoch, lr, loss and its four terms
+    epochs: float  # passes over the stream D_r ∪ D_E^r (fractional when stopped early)
+    steps: int
+    samples_per_s: float  # rows forwarded (batch + memory batch) per second of training
+    steps_per_s: float
+    seconds: float
+    num_new: int  # new samples trained on (with a positive target)
+    num_memory: int
+    num_expert: int
+
+    def summary(self) -> dict:
+        """The plain-JSON figures (no arrays, no model)."""
+        last = self.history[-1] if self.history else {}
+        return {"steps": self.steps, "epochs": self.epochs, "samples_per_s": self.samples_per_s,
+                "steps_per_s": self.steps_per_s, "seconds": self.seconds, "num_new": self.num_new,
+                "num_memory": self.num_memory, "num_expert": self.num_expert,
+                "final_loss": last.get("loss"), "mean_difficulty": _nanmean(self.difficulty)}
+
+
+def _nanmean(x: np.ndarray) -> float | None:
+    return float(np.nanmean(x)) if np.isfinite(x).any() else None
+
+
+# --------------------------------------------------------------------------- schedule and sets
+
+def learning_rate(step: int, total_steps: int, cfg: LPLConfig) -> float:
+    """lr at optimiser step ``step`` (0-based): optional linear warm-up, then cosine from cfg.lr
+    to cfg.min_lr at the last step (METHOD.md §6, code)."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    rest = max(1, total_steps - 1 - cfg.warmup_steps)
+    progress = min(1.0, (step - cfg.warmup_steps) / rest)
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress))
+
+
+def expert_mix_size(num_new: int, num_expert: int, cfg: LPLConfig) -> int:
+    """|D_E^r| = min(round(ratio x |D_r|), expert_cap, available) (METHOD.md §6); with
+    expert_only, every available expert sample up to the cap."""
+    if cfg.expert_only:
+        return min(num_expert, cfg.expert_cap)
+    if not cfg.expert_mix_on:
+        return 0
+    return min(int(math.floor(cfg.expert_mix_ratio * num_new + 0.5)), cfg.expert_cap, num_expert)  # half up
+
+
+def expert_subsample(expert: samples_lib.SampleSet, num_new: int, cfg: LPLConfig) -> np.ndarray:
+    """Sorted rows of ``expert`` (among those with a positive target) forming D_E^r: a uniform
+    draw without replacement of `expert_mix_size` rows, fixed by cfg.seed."""
+    pool = np.flatnonzero(expert.has_positive)
+    size = expert_mix_size(num_new, len(pool), cfg)
+    gen = torch.Generator().manual_seed(cfg.seed + 7919)  # its own stream: independent of the budget
+    pick = torch.randperm(len(pool), generator=gen)[:size].numpy()
+    return np.sort(pool[pick]).astype(np.int64)
+
+
+# --------------------------------------------------------------------------- training
+
+def train_round(model: torch.nn.Module, new: samples_lib.SampleSet | None, memory: samples_lib.SampleSet | None,
+                memory_response: StoredResponse | None, expert: samples_lib.SampleSet | None, cfg: LPLConfig,
+                on_progress: Callable[[dict], None] | None = None) -> RoundTrainResult:
+    """Train ``model`` (an AnchorPlanner, in place) for one round; returns it with the figures.
+
+    new = D_r; memory = M_r with memory_response = u_x per memory row (default: its targets);
+    expert = the expert-state samples D_E^r is drawn from. Samples without a positive target
+    carry no loss and are never drawn. on_progress(info) after every step.
+    """
+    if cfg.expert_only:
+        if expert is None or not expert.size:
+            raise ValueError("lpl expert_only (expert-log SFT) needs expert samples: pass the expert sample set")
+    elif new is None or not new.has_positive.any():
+        raise ValueError("no new sample has a positive target: nothing to learn this round")
+    library_ids = {s.library_id for s in (new, memory, expert) if s is not None and s.library_id}
+    if len(library_ids) > 1:
+        raise ValueError(f"new, memory and expert samples use different anchor libraries {sorted(library_ids)}: "
+                         "rebuild them with one library")
+    if memory is not None and memory_response is not None and len(memory_response.anchor_ids) != memory.size:
+        raise ValueError(f"stored response has {len(memory_response.anchor_ids)} rows for {memory.size} memory samples")
+    deterministic, threads = torch.are_deterministic_algorithms_enabled(), torch.get_num_threads()
+    torch.use_deterministic_algorithms(True)
+    torch.set_num_threads(cfg.torch_threads)
+    try:
+        return _train(model, new, memory, memory_response, expert, cfg, on_progress)
+    finally:
+        torch.use_deterministic_algorithms(deterministic)
+        torch.set_num_threads(threads)
+
+
+@dataclasses.dataclass
+class _Rows:
+    """Every sample of the round in one table: new rows [0, n), expert [n, n + e), memory after."""
+
+    feats: object  # SceneFeatures (torch)
+    target_ids: torch.Tensor  # (N, T)
+    target_scores: torch.Tensor  # (N, T)
+    response_ids: torch.Tensor  # (m, W) memory rows only
+    response_values: torch.Tensor
+    num_new: int
+    num_expert: int
+    num_memory: int
+    new_source: str  # "new", or "expert" when the expert samples are D (expert-log SFT)
+
+    def source_of(self, g: np.ndarray) -> np.ndarray:
+        """(R,) source names of global rows g."""
+        names = np.asarray([self.new_source, "memory", "expert"], dtype=str)
+        return names[np.where(g < self.num_new, 0, np.where(g < self.num_new + self.num_expert, 2, 1))]
+
+
+def _layout(new, memory, memory_response, expert, cfg) -> tuple[_Rows, np.ndarray, np.ndarray]:
+    """(rows, expert_index, local index of every global row). With expert_only the expert
+    subsample takes the place of D_r (weight 1) and there is no expert mix."""
+    num_new_pos = 0 if new is None else int(new.has_positive.sum())
+    expert_index = (expert_subsample(expert, num_new_pos, cfg) if expert is not None
+                    else np.zeros(0, np.int64))
+    parts: list[samples_lib.SampleSet] = []
+    if cfg.expert_only:
+        parts.append(expert.take(expert_index))
+        num_new, num_expert, new_local = len(expert_index), 0, expert_index
+    else:
+        num_new, num_expert, new_local = new.size, len(expert_index), np.arange(new.size)
+        parts.append(new)
+        if num_expert:
+            parts.append(expert.take(expert_index))
+    num_memory = memory.size if memory is not None and cfg.replay_on else 0
+    if num_memory:
+        parts.append(memory)
+    both = samples_lib.SampleSet.concat(parts)
+    if num_memory:
+        resp = memory_response or StoredResponse.of_targets(memory)
+        r_ids = torch.from_numpy(resp.anchor_ids.astype(np.int64))
+        r_val = torch.from_numpy(resp.values.astype(np.float32))
+    else:
+        r_ids, r_val = torch.zeros((0, 1), dtype=torch.int64), torch.zeros((0, 1))
+    local = np.concatenate([new_local, expert_index[:num_expert], np.arange(num_memory)]).astype(np.int64)
+    rows = _Rows(both.features.to_torch(), torch.from_numpy(both.target_ids), torch.from_numpy(both.target_scores),
+                 r_ids, r_val, num_new, num_expert, num_memory, "expert" if cfg.expert_only else "new")
+    return rows, expert_index, local
+
+
+def _stored_logits(model, feats_mem, logits_mem: torch.Tensor, cand_mem: torch.Tensor,
+                   resp_ids: torch.Tensor) -> torch.Tensor:
+    """o_θ at the stored anchors (B, W): gathered from the L_AS forward where every stored id is
+    a candidate (the usual case: stored ids are the supervised ones, always candidates), else
+    a second forward over the stored ids."""
+    valid = resp_ids >= 0
+    match = resp_ids[:, :, None] == cand_mem[:, None, :]  # (B, W, C)
+    if bool((match.any(-1) | ~valid).all()):
+        return logits_mem.gather(1, match.to(torch.int8).argmax(-1))
+    return model(feats_mem, resp_ids.clamp(min=0))
+
+
+def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progress) -> RoundTrainResult:
+    t_start = time.perf_counter()
+    torch.manual_seed(cfg.seed)  # dropout, if any
+    gen = torch.Generator().manual_seed(cfg.seed)  # shuffles, memory draws, negatives
+    rows, expert_index, local = _layout(new, memory, memory_response, expert, cfg)
+    n, e, m = rows.num_new, rows.num_expert, rows.num_memory
+    has_pos = ((rows.target_ids >= 0) & (rows.target_scores > 0)).any(1).numpy()
+    stream = np.flatnonzero(has_pos[:n + e])  # D_r ∪ D_E^r rows that carry a loss
+    mem_rows = n + e + np.flatnonzero(has_pos[n + e:])  # memory rows that carry a loss
+    k = int(model.cfg.num_anchors)
+    steps_per_epoch = math.ceil(len(stream) / cfg.batch_size)
+    total = cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    model.train()
+
+    num_rows = n + e + m
+    seen_sum, seen_cnt = np.zeros(num_rows), np.zeros(num_rows, np.int64)  # epoch means, epochs seen
+    records: list[tuple[np.ndarray, ...]] = []  # per epoch: (rows, visits, loss_as, loss_der)
+    mem_order, mem_ptr = np.zeros(0, np.int64), 0
+    history: list[dict] = []
+    step, forwarded, train_seconds, passes = 0, 0, 0.0, 0.0
+    stop = False
+    for epoch in range(cfg.epochs):
+        ep_sum, ep_cnt, ep_der = np.zeros(num_rows), np.zeros(num_rows, np.int64), np.zeros(num_rows)
+        perm = stream[torch.randperm(len(stream), generator=gen).numpy()]
+        for lo in range(0, len(perm), cfg.batch_size):
+            t0 = time.perf_counter()
+            lr = learning_rate(step, total, cfg)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            main = perm[lo:lo + cfg.batch_size]
+            mem = np.zeros(0, np.int64)
+            if len(mem_rows):  # the memory batch: the next rows of a shuffled cycle over M_r
+                want = min(cfg.memory_batch, len(mem_rows))
+                if mem_ptr + want > len(mem_order):
+                    mem_order = np.concatenate([mem_order[mem_ptr:],
+                                                mem_rows[torch.randperm(len(mem_rows), generator=gen).numpy()]])
+                    mem_ptr = 0
+                    mem_order = _dedupe_head(mem_order, want)
+                mem, mem_ptr = mem_order[mem_ptr:mem_ptr + want], mem_ptr + want
+            idx = torch.from_numpy(np.concatenate([main, mem]))
+            ids, scores = rows.target_ids[idx], rows.target_scores[idx]
+            cand = losses.candidate_subset(ids, k, cfg.num_candidates, gen, scores)  # (B, C)
+            y = losses.dense_candidate_targets(cand, ids, scores, k)  # (B, C)
+            feats = rows.feats.take(idx)
+            logits = model(feats, cand)  # (B, C)
+            loss_as, teacher = losses.anchor_score_loss(logits, y, torch.ones_like(cand, dtype=torch.bool),
+                                                        cfg.eps, cfg.lambda_kl)
+            valid = teacher >= 0
+            b = len(main)
+            is_new = torch.from_numpy(main < n)
+            zero = logits.new_zeros(())
+            l_new = losses.mean_over_valid(loss_as[:b], valid[:b] & is_new)
+            l_exp = losses.mean_over_valid(loss_as[:b], valid[:b] & ~is_new) if e else zero
+            l_rep, l_der, der = zero, zero, None
+            if len(mem):
+                l_rep = losses.mean_over_valid(loss_as[b:], valid[b:])
+                if cfg.der_on:
+                    r_ids = rows.response_ids[torch.from_numpy(mem - n - e)]
+                    r_val = rows.response_values[torch.from_numpy(mem - n - e)]
+                    o = _stored_logits(model, feats.take(slice(b, None)), logits[b:], cand[b:], r_ids)  # (Bm, W)
+                    r_mask = r_ids >= 0
+                    der = losses.der_loss(o, r_val, r_mask, cfg.eps_d)
+                    l_der = losses.mean_over_valid(der, r_mask.any(1))
+            total_loss = losses.lpl_objective(l_new, l_rep, l_der, l_exp, cfg.lambda_rep, cfg.lambda_der, cfg.lambda_e)
+            opt.zero_grad(set_to_none=True)
+            total_loss.backward()
+            if cfg.grad_clip_norm is not None:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+            opt.step()
+            train_seconds += time.perf_counter() - t0
+
+            g = idx.numpy()
+            la = loss_as.detach().double().numpy()
+            np.add.at(ep_sum, g, la)
+            np.add.at(ep_cnt, g, 1)
+            if der is not None:
+                np.add.at(ep_der, mem, der.detach().double().numpy())
+            step += 1
+            forwarded += len(g)
+            passes += b / max(len(stream), 1)
+            info = {"step": step, "total_steps": total, "epoch": epoch, "lr": lr, "loss": float(total_loss.detach()),
+                    "loss_new": float(l_new.detach()), "loss_replay": float(l_rep.detach()),
+                    "loss_der": float(l_der.detach()), "loss_expert": float(l_exp.detach()),
+                    "samples_per_s": forwarded / max(train_seconds, 1e-9)}
+            history.append(info)
+            if on_progress:
+                on_progress(info)
+            over_time = cfg.time_budget_s is not None and time.perf_counter() - t_start >= cfg.time_budget_s
+            if step >= total or over_time:
+                stop = True
+                break
+        hit = np.flatnonzero(ep_cnt)
+        der_mean = np.where((hit >= n + e) & cfg.der_on, ep_der[hit] / ep_cnt[hit], np.nan)
+        records.append((hit, ep_cnt[hit], ep_sum[hit] / ep_cnt[hit], der_mean, np.full(len(hit), epoch)))
+        seen_sum[hit] += ep_sum[hit] / ep_cnt[hit]  # h averages the epoch means (what sample_losses holds)
+        seen_cnt[hit] += 1
+        if stop:
+            break
+    model.eval()
+
+    h = np.where(seen_cnt > 0, seen_sum / np.maximum(seen_cnt, 1), np.nan)
+    cat = [np.concatenate([r[i] for r in records]) for i in range(5)]
+    g = cat[0].astype(np.int64)
+    table = SampleLosses(rows.source_of(g), local[g], cat[4].astype(np.int64), cat[1].astype(np.int64),
+                         cat[2].astype(np.float64), cat[3].astype(np.float64))
+    difficulty, visits = h[:n], seen_cnt[:n]
+    if cfg.expert_only:  # D was the expert subsample: h over the full expert set's rows
+        difficulty, visits = np.full(expert.size, np.nan), np.zeros(expert.size, np.int64)
+        difficulty[expert_index], visits[expert_index] = h[:n], seen_cnt[:n]
+    mem_size = memory.size if memory is not None else 0
+    mem_h, mem_v = np.full(mem_size, np.nan), np.zeros(mem_size, np.int64)
+    if m:
+        mem_h, mem_v = h[n + e:], seen_cnt[n + e:]
+    return RoundTrainResult(model, difficulty, visits, mem_h, mem_v, expert_index, table, history,
+                            passes, step, forwarded / max(train_seconds, 1e-9), step / max(train_seconds, 1e-9),
+                            time.perf_counter() - t_start, int(has_pos[:n].sum()), int(len(mem_rows)),
+                            int(has_pos[n:n + e].sum()))
+
+
+def _dedupe_head(order: np.ndarray, want: int) -> np.ndarray:
+    """Reorder so the first ``want`` rows are distinct (a cycle's leftover tail plus a fresh
+    shuffle can repeat a row within one memory batch): later duplicates move back, order kept."""
+    head, seen, rest = [], set(), []
+    for r in order.tolist():
+        if len(head) < want and r not in seen:
+            head.append(r)
+            seen.add(r)
+        else:
+            rest.append(r)
+    return np.asarray(head + rest, np.int64)

@@ -1,0 +1,346 @@
+"""Pretraining the base policy π_0 on expert-state samples (METHOD.md §3 "Pretraining").
+
+`pretrain` minimises the anchor-score loss L_AS over candidate subsets (every supervised
+anchor plus random negatives) with AdamW, a linear warm-up and cosine decay to a floor, and
+writes the checkpoint. Same samples + config + seed → the same weights (one torch.Generator
+drives shuffling and negatives; deterministic algorithms on).
+
+`pretrain_from_scenarios` is the whole stage as the CLI runs it: anchor library from the
+training scenarios, expert samples, training, held-out figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+
+from r2lpl.model import anchors as anchors_lib
+from r2lpl.model import checkpoint as checkpoint_lib
+from r2lpl.model import losses
+from r2lpl.model import planner as planner_lib
+from r2lpl.model import samples as samples_lib
+from r2lpl.model import targets as targets_lib
+from r2lpl.sim import types
+
+
+TRAIN_TOP1_SAMPLES = 2048
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Pretraining hyper-parameters; defaults are METHOD.md §3's (paper / code)."""
+
+    epochs: int = 30
+    batch_size: int = 72
+    lr: float = 1e-4  # peak learning rate after warm-up
+    warmup_steps: int = 1000  # paper; capped at warmup_fraction of the planned steps (small budgets)
+    warmup_fraction: float = 0.1
+    weight_decay: float = 0.01  # AdamW (code)
+    min_lr: float = 1e-5  # cosine floor (code)
+    num_candidates: int = 256  # candidate subset C(s) (code: 128-256)
+    eps: float = 1.0  # softmax temperature of q^θ
+    lambda_kl: float = 0.1  # paper
+    seed: int = 0
+    max_steps: int | None = None  # stop after this many optimiser steps (demos, tests)
+    time_budget_s: float | None = None  # stop once training has run this long [s]
+    eval_batch_size: int = 128
+    eval_every_epochs: int = 1  # validation figures every this many epochs (and after the last)
+    # gradient-norm clipping (ours; METHOD.md is silent): guards the early steps against the
+    # gradient spikes a freshly initialised anchor MLP shows (measured up to 80x the median)
+    grad_clip_norm: float | None = 1.0
+    # intra-op threads while training: on a shared or small CPU one thread is both faster (no
+    # spinning against other processes: 10x and more measured on a loaded 2-core machine) and
+    # bitwise reproducible; raise it on a dedicated machine
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "num_candidates", "eval_batch_size", "torch_threads",
+                     "eval_every_epochs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train config: {name} must be at least 1, got {getattr(self, name)}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"train config: max_steps must be at least 1, got {self.max_steps}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainResult:
+    """What pretraining produced; `to_dict` is the JSON report."""
+
+    checkpoint_path: pathlib.Path
+    steps: int
+    epochs: float  # passes over the training samples (fractional when stopped early)
+    step_loss: list[float]  # training L_AS per optimiser step
+    history: list[dict]  # per epoch: epoch, step, train_loss, val_loss, val_top1, lr, seconds
+    train_loss: float  # mean over the last epoch's steps
+    val_loss: float | None  # L_AS on the validation samples (candidate subsets, fixed seed)
+    val_top1: float | None  # argmax over all K anchors == teacher, on validation samples
+    train_top1: float  # the same on (up to TRAIN_TOP1_SAMPLES of) the training samples
+    samples_per_s: float  # training samples per second of training (evaluation excluded)
+    seconds: float
+    num_samples: int  # training samples with a positive target (the others carry no loss)
+    num_skipped: int  # training samples without a positive target
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["checkpoint_path"] = str(self.checkpoint_path)
+        return d
+
+
+# --------------------------------------------------------------------------- schedule
+
+def learning_rate(step: int, total_steps: int, cfg: TrainConfig) -> float:
+    """METHOD.md §3 schedule at optimiser step ``step`` (0-based): linear warm-up to cfg.lr over
+    min(warmup_steps, warmup_fraction x total) steps, then cosine decay to cfg.min_lr at the end."""
+    warm = warmup_steps(total_steps, cfg)
+    if step < warm:
+        return cfg.lr * (step + 1) / warm
+    rest = max(1, total_steps - warm)
+    progress = min(1.0, (step - warm) / rest)
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress))
+
+
+def warmup_steps(total_steps: int, cfg: TrainConfig) -> int:
+    """The paper's 1000 warm-up steps, scaled down when the whole budget is small."""
+    return max(1, min(cfg.warmup_steps, int(round(cfg.warmup_fraction * total_steps))))
+
+
+# --------------------------------------------------------------------------- batches
+
+def _batch_loss(model: torch.nn.Module, feats, sample_ids: torch.Tensor, target_ids: torch.Tensor,
+                target_scores: torch.Tensor, num_anchors: int, cfg: TrainConfig, generator: torch.Generator
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """L_AS per sample (B,) and whether it counts (B,) for the samples sample_ids."""
+    ids, scores = target_ids[sample_ids], target_scores[sample_ids]
+    cand = losses.candidate_subset(ids, num_anchors, cfg.num_candidates, generator, scores)  # (B, C)
+    y = losses.dense_candidate_targets(cand, ids, scores, num_anchors)  # (B, C)
+    logits = model(feats.take(sample_ids), cand)  # (B, C)
+    loss, teacher = losses.anchor_score_loss(logits, y, torch.ones_like(cand, dtype=torch.bool), cfg.eps,
+                                             cfg.lambda_kl)
+    return loss, teacher >= 0
+
+
+@torch.no_grad()
+def evaluate(model: torch.nn.Module, sample_set: samples_lib.SampleSet, num_anchors: int, cfg: TrainConfig
+             ) -> tuple[float, float]:
+    """(L_AS over candidate subsets drawn with a fixed seed, top-1 over all K vs the teacher)
+    on the samples that have a positive; NaN for an empty set."""
+    sample_set = sample_set.take(sample_set.has_positive)
+    if sample_set.size == 0:
+        return float("nan"), float("nan")
+    was_training = model.training
+    model.eval()
+    feats = sample_set.features.to_torch()
+    tid, tsc = torch.from_numpy(sample_set.target_ids), torch.from_numpy(sample_set.target_scores)
+    teacher = torch.from_numpy(sample_set.teacher)
+    gen = torch.Generator().manual_seed(cfg.seed + 1)  # the same negatives at every evaluation
+    loss_sum, hits = 0.0, 0
+    for lo in range(0, sample_set.size, cfg.eval_batch_size):
+        idx = torch.arange(lo, min(lo + cfg.eval_batch_size, sample_set.size))
+        loss, _ = _batch_loss(model, feats, idx, tid, tsc, num_anchors, cfg, gen)
+        loss_sum += float(loss.sum())
+        hits += int((model(feats.take(idx)).argmax(dim=1) == teacher[idx]).sum())  # (B, K) logits
+    model.train(was_training)
+    return loss_sum / sample_set.size, hits / sample_set.size
+
+
+# --------------------------------------------------------------------------- training
+
+def pretrain(sample_set: samples_lib.SampleSet, val_samples: samples_lib.SampleSet | None,
+             library: anchors_lib.AnchorLibrary, planner_cfg: planner_lib.PlannerConfig, train_cfg: TrainConfig,
+             out_dir: str | pathlib.Path, on_progress: Callable[[dict], None] | None = None) -> PretrainResult:
+    """Train an AnchorPlanner on expert samples and write OUT_DIR/planner.pt.
+
+    Per step: a shuffled batch, its candidate subsets (all supervised anchors + random
+    negatives), L_AS averaged over samples with a positive; AdamW with `learning_rate`.
+    on_progress(info) after every step with step, total_steps, epoch, loss, lr, samples_per_s.
+    """
+    for name, s in (("training", sample_set), ("validation", val_samples)):
+        if s is not None and s.library_id and s.library_id != library.id:
+            raise ValueError(f"{name} samples were built with anchor library {s.library_id}, not {library.id}: "
+                             "rebuild the samples with this library")
+    num_skipped = int((~sample_set.has_positive).sum())
+    train = sample_set.take(sample_set.has_positive)
+    if train.size == 0:
+        raise ValueError("no training sample has a positive target: nothing to learn")
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    deterministic, threads = torch.are_deterministic_algorithms_enabled(), torch.get_num_threads()
+    torch.use_deterministic_algorithms(True)
+    torch.set_num_threads(train_cfg.torch_threads)
+    try:
+        return _train(train, val_samples, library, planner_cfg, train_cfg, out_dir, on_progress, num_skipped)
+    finally:
+        torch.use_deterministic_algorithms(deterministic)
+        torch.set_num_threads(threads)
+
+
+def _train(train: samples_lib.SampleSet, val_samples, library, planner_cfg, cfg: TrainConfig,
+           out_dir: pathlib.Path, on_progress, num_skipped: int) -> PretrainResult:
+    t_start = time.perf_counter()
+    torch.manual_seed(cfg.seed)  # model initialisation
+    gen = torch.Generator().manual_seed(cfg.seed)  # shuffling and negatives
+    model = planner_lib.AnchorPlanner(planner_cfg, torch.from_numpy(library.poses))
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    num, k = train.size, library.size
+    steps_per_epoch = math.ceil(num / cfg.batch_size)
+    total = cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
+    feats = train.features.to_torch()
+    tid, tsc = torch.from_numpy(train.target_ids), torch.from_numpy(train.target_scores)
+
+    step, seen, train_seconds = 0, 0, 0.0
+    step_loss: list[float] = []
+    history: list[dict] = []
+    stop = False
+    for epoch in range(cfg.epochs):
+        perm = torch.randperm(num, generator=gen)
+        epoch_losses = []
+        for lo in range(0, num, cfg.batch_size):
+            t0 = time.perf_counter()
+            lr = learning_rate(step, total, cfg)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            idx = perm[lo:lo + cfg.batch_size]
+            loss, valid = _batch_loss(model, feats, idx, tid, tsc, k, cfg, gen)
+            mean = losses.mean_over_valid(loss, valid)
+            opt.zero_grad(set_to_none=True)
+            mean.backward()
+            if cfg.grad_clip_norm is not None:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
+            opt.step()
+            train_seconds += time.perf_counter() - t0
+            step += 1
+            seen += len(idx)
+            value = float(mean.detach())
+            step_loss.append(value)
+            epoch_losses.append(value)
+            if on_progress:
+                on_progress({"step": step, "total_steps": total, "epoch": epoch + 1, "loss": value, "lr": lr,
+                             "samples_per_s": seen / max(train_seconds, 1e-9)})
+            over_time = cfg.time_budget_s is not None and time.perf_counter() - t_start >= cfg.time_budget_s
+            if step >= total or over_time:
+                stop = True
+                break
+        due = stop or epoch + 1 == cfg.epochs or (epoch + 1) % cfg.eval_every_epochs == 0
+        val_loss, val_top1 = (evaluate(model, val_samples, k, cfg)
+                              if due and val_samples is not None and val_samples.size else (None, None))
+        history.append({"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(epoch_losses)),
+                        "val_loss": val_loss, "val_top1": val_top1, "lr": lr,
+                        "seconds": time.perf_counter() - t_start})
+        if stop:
+            break
+
+    # top-1 on the training samples (at most TRAIN_TOP1_SAMPLES: a full-K forward each)
+    _, train_top1 = evaluate(model, train.take(slice(0, TRAIN_TOP1_SAMPLES)), k, cfg)
+    last = history[-1]  # the last epoch is always evaluated
+    path = out_dir / "planner.pt"
+    result = PretrainResult(path, step, seen / num, step_loss, history, last["train_loss"], last["val_loss"],
+                            last["val_top1"], train_top1, seen / max(train_seconds, 1e-9),
+                            time.perf_counter() - t_start, num, num_skipped)
+    meta = {"stage": "pretrain", "train_config": dataclasses.asdict(cfg),
+            "result": {key: v for key, v in result.to_dict().items() if key != "step_loss"},
+            "step_loss": step_loss}
+    checkpoint_lib.save_checkpoint(path, model, library, meta)
+    return result
+
+
+# --------------------------------------------------------------------------- the stage
+
+def split_holdout(scenario_set: types.ScenarioSet, every: int = 10) -> tuple[types.ScenarioSet, types.ScenarioSet]:
+    """(train, held out): every ``every``-th scenario (by position) held out for the
+    validation loss; a set of one scenario holds none out."""
+    held = [s for i, s in enumerate(scenario_set.scenarios) if len(scenario_set) > 1 and i % every == every - 1]
+    if len(scenario_set) > 1 and not held:
+        held = [scenario_set.scenarios[-1]]
+    keep_ids = {s.scenario_id for s in held}
+    rest = [s for s in scenario_set.scenarios if s.scenario_id not in keep_ids]
+    maps = scenario_set.maps
+    return (types.ScenarioSet(rest, {m: maps[m] for m in {s.map_id for s in rest}}),
+            types.ScenarioSet(held, {m: maps[m] for m in {s.map_id for s in held}}))
+
+
+def build_library(scenario_set: types.ScenarioSet, k: int, seed: int = 0, stride_steps: int = 5
+                  ) -> anchors_lib.AnchorLibrary:
+    """The anchor library (k-means, METHOD.md §1) of a scenario set's expert futures; a small set
+    falls back to every step's future when strided ones hold fewer distinct futures than k."""
+    for stride in dict.fromkeys((stride_steps, 1)):
+        futures = anchors_lib.expert_futures(scenario_set, stride_steps=stride)
+        try:
+            return anchors_lib.build_anchor_library(futures, k, seed=seed)
+        except ValueError:
+            if stride == 1:
+                raise
+    raise AssertionError("unreachable")
+
+
+def pretrain_from_scenarios(train_set: types.ScenarioSet, val_set: types.ScenarioSet | None, preset: str,
+                            out_dir: str | pathlib.Path, train_cfg: TrainConfig, stride_steps: int = 5,
+                            workers: int = 1, target_cfg: targets_lib.TargetConfig = targets_lib.TargetConfig(),
+                            on_stage: Callable[[str, int], Callable[[int], None] | None] | None = None,
+                            on_progress: Callable[[dict], None] | None = None) -> dict:
+    """The pretraining stage: OUT/anchors.npz (K of the preset, from train_set), expert samples
+    of train_set (validation samples from val_set, else from held-out training scenarios),
+    OUT/planner.pt. Returns the figures (dict) the CLI reports; on_stage(name, total) may
+    return a per-scenario progress callback for the sampling stages."""
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures: dict = {"preset": preset}
+    t0 = time.perf_counter()
+    if val_set is None:
+        train_set, val_set = split_holdout(train_set)
+        figures["validation"] = f"held out {len(val_set)} training scenarios"
+    else:
+        figures["validation"] = f"{len(val_set)} validation scenarios"
+    library = build_library(train_set, anchors_lib.PRESET_K[preset], seed=train_cfg.seed)
+    anchors_lib.save_library(library, out_dir / "anchors.npz")
+    figures["library"] = {"id": library.id, "k": library.size, "seconds": time.perf_counter() - t0}
+
+    planner_cfg = planner_lib.PlannerConfig.preset(preset)
+    if planner_cfg.num_anchors != library.size:
+        planner_cfg = dataclasses.replace(planner_cfg, num_anchors=library.size)
+    feature_cfg = planner_cfg.features
+
+    def sample(name: str, scenario_set: types.ScenarioSet) -> samples_lib.SampleSet | None:
+        if not len(scenario_set):
+            return None
+        t = time.perf_counter()
+        cb = on_stage(name, len(scenario_set)) if on_stage else None
+        out = samples_lib.expert_samples(scenario_set, library, feature_cfg, target_cfg, stride_steps, workers,
+                                         on_batch=cb)
+        secs = time.perf_counter() - t
+        figures[name] = {"scenarios": len(scenario_set), "samples": out.size, "seconds": secs,
+                         "samples_per_s": out.size / max(secs, 1e-9),
+                         "with_positive": int(out.has_positive.sum())}
+        return out
+
+    train_samples = sample("train_samples", train_set)
+    val_samples = sample("val_samples", val_set)
+    result = pretrain(train_samples, val_samples, library, planner_cfg, train_cfg, out_dir, on_progress)
+    figures["train"] = {k: v for k, v in result.to_dict().items() if k != "step_loss"}
+    figures["seconds"] = time.perf_counter() - t0
+    return figures
+
+
+def write_report(figures: dict, path: str | pathlib.Path) -> pathlib.Path:
+    """The figures as JSON (NaN written as null)."""
+    path = pathlib.Path(path)
+
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(clean(figures), indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
+    return path

@@ -1,0 +1,444 @@
+"""`r2lpl report`: one self-contained HTML page of a run's ROCL rounds, every number from catalog SQL.
+
+Sections, after the paper's figures and tables:
+1. round curve — the policy's score per round on each split and protocol, the expert's dashed (Fig. 4);
+2. round table — score and the five metric columns per round (Table II), and the data per round;
+3. data evolution — retrieved samples by reason, memory by reason and by source round (Fig. 7);
+4. backward transfer — the policy on the scenarios earlier rounds mined (forgetting);
+5. variants — runs sharing the run's prefix, or those given (Table IV);
+6. worst scenarios — the last policy's lowest-scoring scenarios, drawn (Fig. 5/6) when
+   `r2lpl.tasks.pictures` provides the drawings;
+7. stage timing — stage_runs of the run.
+
+Pictures are matplotlib PNGs inlined as base64 ``data:`` URIs; the page loads nothing else (no
+script, no external stylesheet), so it can be mailed or archived as one file.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import html
+import importlib
+import io
+import json
+import math
+import pathlib
+from typing import Any, Callable, Optional, Sequence
+
+from r2lpl.storage import catalog as catalog_lib
+
+POLICY_PREFIX = "checkpoint:"
+DEFAULT_EXPERT = "log-replay"
+# The papers' per-metric columns of Table II: (scores column, header).
+METRIC_COLUMNS = (
+    ("mean_no_ego_at_fault_collisions", "collisions"),
+    ("mean_time_to_collision_within_bound", "TTC"),
+    ("mean_drivable_area_compliance", "drivable"),
+    ("mean_ego_is_comfortable", "comfort"),
+    ("mean_ego_progress_along_expert_route", "progress"),
+)
+REASON_COLOURS = {"failure": "#d62728", "risk": "#ff7f0e", "conflict": "#1f77b4", None: "#7f7f7f"}
+WORST_SCENARIOS = 3
+PICTURE_FUNCTIONS = ("mined_state_figure", "rollout_strip_figure")
+
+
+class ReportError(ValueError):
+    """The run cannot be reported (one line naming the run and the fix)."""
+
+
+# ----------------------------------------------------------------------------- data (SQL only)
+
+
+def rows(cat: catalog_lib.Catalog, sql: str, **params: Any) -> list[dict]:
+    """A query's rows as dicts (every number of the page comes through here)."""
+    t = cat.query(sql, params=params or None)
+    return t.to_pylist()
+
+
+@dataclasses.dataclass(frozen=True)
+class RunInfo:
+    run: str
+    config: dict
+    rounds_set: str  # the rounds' own scenario set (scores.split)
+    expert: str
+    variant: str
+
+
+def run_info(cat: catalog_lib.Catalog, run: str) -> RunInfo:
+    found = rows(cat, "SELECT config FROM runs WHERE run = $run", run=run)
+    if not found:
+        known = [r["run"] for r in rows(cat, "SELECT run FROM runs ORDER BY run")]
+        raise ReportError(f"run {run!r} is not in {cat.path} (runs: {', '.join(known) or 'none'}); "
+                          "pass --run with one of them, or --store for another store")
+    config = json.loads(found[0]["config"]) if isinstance(found[0]["config"], str) else found[0]["config"]
+    scen = config.get("scenarios", {})
+    if scen.get("path"):
+        rounds_set = pathlib.Path(scen["path"]).name or "scenarios"
+    else:
+        rounds_set = scen.get("split", "") if not scen.get("seed") else f"{scen.get('split')}-s{scen['seed']}"
+    rocl = config.get("rocl", {})
+    return RunInfo(run, config, rounds_set, rocl.get("expert_planner", DEFAULT_EXPERT), rocl.get("variant", "?"))
+
+
+def policy_scores(cat, run: str) -> list[dict]:
+    return rows(cat, "SELECT round, split, protocol, score, num_scenarios, "
+                     + ", ".join(c for c, _ in METRIC_COLUMNS)
+                     + " FROM scores WHERE run = $run AND starts_with(planner, $prefix) ORDER BY split, protocol, round",
+                run=run, prefix=POLICY_PREFIX)
+
+
+def expert_scores(cat, run: str, expert: str) -> list[dict]:
+    return rows(cat, "SELECT split, protocol, avg(score) AS score FROM scores WHERE run = $run AND planner = $expert "
+                     "GROUP BY ALL ORDER BY ALL", run=run, expert=expert)
+
+
+def data_per_round(cat, run: str) -> list[dict]:
+    return rows(cat, """
+        WITH m AS (SELECT round, count(*) AS mined, count(DISTINCT scenario_id) AS mined_scenarios
+                   FROM mined_frames WHERE run = $run GROUP BY round),
+             t AS (SELECT round, count(*) FILTER (NOT discarded) AS targets, count(*) FILTER (discarded) AS discarded
+                   FROM targets WHERE run = $run GROUP BY round),
+             mem AS (SELECT round, count(*) AS memory FROM memory WHERE run = $run GROUP BY round)
+        SELECT round, mined, mined_scenarios, targets, discarded, memory
+        FROM m FULL JOIN t USING (round) FULL JOIN mem USING (round) ORDER BY round""", run=run)
+
+
+def retrieved_by_reason(cat, run: str) -> list[dict]:
+    return rows(cat, "SELECT round, primary_reason AS reason, count(*) AS n FROM targets "
+                     "WHERE run = $run AND NOT discarded GROUP BY ALL ORDER BY ALL", run=run)
+
+
+def memory_by_reason(cat, run: str) -> list[dict]:
+    return rows(cat, "SELECT round, primary_reason AS reason, count(*) AS n FROM memory WHERE run = $run "
+                     "GROUP BY ALL ORDER BY ALL", run=run)
+
+
+def memory_by_source(cat, run: str) -> list[dict]:
+    return rows(cat, "SELECT round, source_round, count(*) AS n FROM memory WHERE run = $run GROUP BY ALL ORDER BY ALL",
+                run=run)
+
+
+def backward_transfer_rows(cat, run: str) -> list[dict]:
+    return rows(cat, "SELECT round, split, protocol, source_round, num_scenarios, score, score_at_source, "
+                     "backward_transfer FROM backward_transfer WHERE run = $run ORDER BY split, protocol, round, "
+                     "source_round", run=run)
+
+
+def compare_runs(cat, run: str, compare: Sequence[str] | None) -> list[str]:
+    """The runs of the variants table: ``compare`` (with ``run`` first), else every run sharing
+    ``run``'s prefix (its id up to the last '-' or '_', or the whole id)."""
+    if compare:
+        return [run, *[r for r in compare if r != run]]
+    cut = max(run.rfind("-"), run.rfind("_"))
+    prefix = run[:cut + 1] if cut > 0 else run
+    found = [r["run"] for r in rows(cat, "SELECT run FROM runs WHERE starts_with(run, $p) ORDER BY run", p=prefix)]
+    return [run, *[r for r in found if r != run]]
+
+
+def variant_scores(cat, runs: Sequence[str], split: str, protocol: str = "NR") -> list[dict]:
+    return rows(cat, "SELECT s.run, s.round, s.score, r.config->'rocl'->>'variant' AS variant FROM scores s "
+                     "JOIN runs r USING (run) WHERE list_contains($runs, s.run) AND s.split = $split "
+                     "AND s.protocol = $protocol AND starts_with(s.planner, $prefix) ORDER BY s.run, s.round",
+                runs=list(runs), split=split, protocol=protocol, prefix=POLICY_PREFIX)
+
+
+def worst_scenarios(cat, run: str, split: str, protocol: str = "NR", limit: int = WORST_SCENARIOS) -> list[dict]:
+    """The last round's policy's lowest-scoring scenarios (metrics shard '<split>.<protocol>.checkpoint_*')."""
+    return rows(cat, """
+        WITH last AS (SELECT max(round) AS round FROM metrics WHERE run = $run AND shard LIKE $pattern ESCAPE '!')
+        SELECT m.round, m.scenario_id, m.scenario_type, 100 * m.score AS score,
+               100 * m.no_ego_at_fault_collisions AS collisions, 100 * m.drivable_area_compliance AS drivable,
+               100 * m.ego_progress_along_expert_route AS progress
+        FROM metrics m, last WHERE m.run = $run AND m.round = last.round AND m.shard LIKE $pattern ESCAPE '!'
+        ORDER BY m.score, m.scenario_id LIMIT $limit""",
+                run=run, pattern=f"{split}.{protocol}.checkpoint!_%", limit=limit)
+
+
+def stage_timing(cat, run: str) -> list[dict]:
+    return rows(cat, "SELECT round, stage, count(*) FILTER (status = 'completed') AS computed, "
+                     "count(*) FILTER (status = 'cached') AS reused, count(*) FILTER (status = 'failed') AS failed, "
+                     "round(sum(epoch(ended - started)) FILTER (status = 'completed'), 1) AS seconds "
+                     "FROM stage_runs WHERE run = $run GROUP BY ALL ORDER BY round, min(id)", run=run)
+
+
+# ----------------------------------------------------------------------------- pictures
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def png_data_uri(fig) -> str:
+    """A matplotlib figure as a base64 PNG ``data:`` URI (the figure is closed)."""
+    plt = _pyplot()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def round_curve_figure(policy: list[dict], expert: list[dict]):
+    """Fig. 4: score per round, one panel per (split, protocol); the expert's score dashed."""
+    plt = _pyplot()
+    panels = sorted({(r["split"], r["protocol"]) for r in policy})
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
+    for ax, (split, protocol) in zip(axes[0], panels):
+        pts = [(r["round"], r["score"]) for r in policy if (r["split"], r["protocol"]) == (split, protocol)]
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", color="#1f77b4", label="policy")
+        for e in expert:
+            if (e["split"], e["protocol"]) == (split, protocol):
+                ax.axhline(e["score"], ls="--", color="#2ca02c", label="expert (log)")
+        ax.set_title(f"{split} · {protocol}")
+        ax.set_xlabel("round")
+        ax.set_ylabel("score")
+        ax.set_xticks(sorted({p[0] for p in pts}))
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _stacked(ax, data: list[dict], group: str, colours: Callable[[Any], str], title: str, label: Callable[[Any], str]):
+    rounds = sorted({r["round"] for r in data})
+    rank = {g: i for i, g in enumerate(REASON_COLOURS)}  # reasons: failure > risk > conflict
+    groups = sorted({r[group] for r in data}, key=lambda g: (rank.get(g, len(rank)), g if isinstance(g, int) else str(g)))
+    bottom = [0.0] * len(rounds)
+    for g in groups:
+        h = [sum(r["n"] for r in data if r["round"] == x and r[group] == g) for x in rounds]
+        ax.bar(rounds, h, bottom=bottom, color=colours(g), label=label(g), width=0.7)
+        bottom = [b + v for b, v in zip(bottom, h)]
+    ax.set_title(title)
+    ax.set_xlabel("round")
+    ax.set_xticks(rounds)
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+
+
+def data_evolution_figure(retrieved: list[dict], mem_reason: list[dict], mem_source: list[dict]):
+    """Fig. 7: retrieved samples by reason per round, memory by reason and by source round."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
+    reason_colour = lambda g: REASON_COLOURS.get(g, "#7f7f7f")  # noqa: E731
+    _stacked(axes[0], retrieved, "reason", reason_colour, "retrieved targets D_r by reason", str)
+    _stacked(axes[1], mem_reason, "reason", reason_colour, "memory M_{r+1} by reason", str)
+    cmap = plt.get_cmap("viridis")
+    last = max([r["source_round"] for r in mem_source] or [1])
+    _stacked(axes[2], mem_source, "source_round", lambda g: cmap((g - 1) / max(1, last - 1) * 0.85),
+             "memory M_{r+1} by source round", lambda g: f"from round {g}")
+    axes[0].set_ylabel("samples")
+    fig.tight_layout()
+    return fig
+
+
+def _png_file_uri(path: pathlib.Path) -> str:
+    return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def scenario_pictures(cat, run: str, info: RunInfo, worst: list[dict]) -> tuple[list[tuple[str, str]], str | None]:
+    """Fig. 5/6-style drawings (`r2lpl.tasks.pictures`) of each worst scenario's latest mined
+    state (its ``targets`` row: candidates, target, the policy's choice) and of that round's
+    rollout strip, as (caption, data URI); or no pictures and the reason why not."""
+    try:
+        pictures = importlib.import_module("r2lpl.tasks.pictures")
+    except ModuleNotFoundError:
+        return [], "r2lpl.tasks.pictures is not there"
+    missing = [f for f in PICTURE_FUNCTIONS if not hasattr(pictures, f)]
+    if missing:
+        return [], f"r2lpl.tasks.pictures has no {', '.join(missing)}"
+    import tempfile
+
+    from r2lpl.model import anchors as anchors_lib
+    from r2lpl.sim import evaluation, types
+    from r2lpl.sim import format as fmt
+    from r2lpl.tasks import retrieve_stage
+
+    folder = rows(cat, "SELECT path FROM artifacts WHERE run = $run AND stage = 'scenarios' AND shard = $set "
+                       "AND name = 'scenarios' ORDER BY id DESC LIMIT 1", run=run, set=info.rounds_set)
+    library = rows(cat, "SELECT path FROM artifacts WHERE run = $run AND stage = 'anchors' ORDER BY id DESC LIMIT 1",
+                   run=run)
+    if not folder or not library:
+        return [], f"run {run!r} has no scenario set {info.rounds_set!r} or anchor library in the catalog"
+    full = fmt.read_scenario_set(cat.root / pathlib.PurePosixPath(folder[0]["path"]).parent)[0]
+    lib = anchors_lib.load_library(cat.root / library[0]["path"])
+    retrieve_cfg = retrieve_stage.retrieval_config(info.config.get("retrieve"))
+    out = []
+    with tempfile.TemporaryDirectory(prefix="r2lpl-report-") as tmp:
+        for i, w in enumerate(worst):
+            mined = rows(cat, "SELECT * EXCLUDE (path) FROM targets WHERE run = $run AND scenario_id = $sid "
+                              "ORDER BY round DESC, discarded, step LIMIT 1", run=run, sid=w["scenario_id"])
+            if not mined:
+                continue  # never mined: nothing of R² to draw
+            row, r = mined[0], mined[0]["round"]
+            scenario = full.by_id(w["scenario_id"])
+            road_map = evaluation.road_maps_for(types.ScenarioSet([scenario], {scenario.map_id: full.maps[scenario.map_id]}))[scenario.map_id]
+            fig5 = pictures.mined_state_figure(row, scenario, road_map, lib, pathlib.Path(tmp) / f"{i}-mined.png",
+                                               retrieve_cfg)
+            out.append((f"Fig. 5 · {w['scenario_id']}: mined state at step {row['step']} of round {r} "
+                        f"({row['state_class']}, {'discarded' if row['discarded'] else 'target kept'})",
+                        _png_file_uri(pathlib.Path(fig5))))
+            steps = cat.query("SELECT * EXCLUDE (run, round, shard, path) FROM rollout_steps WHERE run = $run AND "
+                              "round = $round AND scenario_id = $sid ORDER BY step",
+                              params={"run": run, "round": r, "sid": w["scenario_id"]})
+            targets = cat.query("SELECT * EXCLUDE (run, round, shard, path) FROM targets WHERE run = $run AND "
+                                "round = $round AND scenario_id = $sid ORDER BY step",
+                                params={"run": run, "round": r, "sid": w["scenario_id"]})
+            fig6 = pictures.rollout_strip_figure(steps, targets, scenario, road_map, pathlib.Path(tmp) / f"{i}-strip.png")
+            out.append((f"Fig. 6 · {w['scenario_id']}: round {r} rollout and its mined states "
+                        f"(final policy's score {w['score']:.1f})", _png_file_uri(pathlib.Path(fig6))))
+    return out, None if out else "none of the worst scenarios was ever mined"
+
+
+# ----------------------------------------------------------------------------- HTML
+
+_CSS = """
+body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:2rem auto;max-width:1200px;color:#222}
+h1{font-size:1.5rem}h2{font-size:1.15rem;margin-top:2rem;border-bottom:1px solid #ddd}
+table{border-collapse:collapse;margin:.5rem 0;font-size:.85rem}
+th,td{border:1px solid #ccc;padding:.2rem .5rem;text-align:right}th{background:#f3f3f3}
+td.l,th.l{text-align:left}img{max-width:100%}.note{color:#666;font-size:.85rem}
+.missing{border:2px dashed #d62728;padding:.6rem;color:#a00}figure{display:inline-block;margin:.5rem}
+figcaption{font-size:.8rem;color:#555}
+"""
+
+
+def _fmt(v: Any) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.2f}"
+    return html.escape(str(v))
+
+
+def html_table(data: list[dict], columns: Sequence[tuple[str, str]], left: Sequence[str] = ()) -> str:
+    if not data:
+        return '<p class="note">no rows yet</p>'
+    cls = {k: ' class="l"' if k in left else "" for k, _ in columns}
+    head = "".join(f"<th{cls[k]}>{html.escape(h)}</th>" for k, h in columns)
+    body = "".join("<tr>" + "".join(f"<td{cls[k]}>{_fmt(r.get(k))}</td>" for k, _ in columns) + "</tr>" for r in data)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _img(uri: str, alt: str) -> str:
+    return f'<img src="{uri}" alt="{html.escape(alt)}">'
+
+
+def round_table_rows(policy: list[dict], split: str, protocol: str) -> list[dict]:
+    out, base = [], None
+    for r in policy:
+        if (r["split"], r["protocol"]) != (split, protocol):
+            continue
+        base = r["score"] if base is None else base
+        out.append({"round": r["round"], "score": r["score"], "delta": r["score"] - base,
+                    **{h: 100 * r[c] for c, h in METRIC_COLUMNS}, "n": r["num_scenarios"]})
+    return out
+
+
+def variants_rows(scores: list[dict], runs: Sequence[str]) -> tuple[list[dict], list[int]]:
+    rounds = sorted({r["round"] for r in scores})
+    out = []
+    for run in runs:
+        mine = {r["round"]: r for r in scores if r["run"] == run}
+        if not mine:
+            continue
+        row = {"run": run, "variant": next(iter(mine.values()))["variant"],
+               **{f"r{k}": mine[k]["score"] if k in mine else None for k in rounds}}
+        done = [mine[k]["score"] for k in rounds if k in mine and k > 0]
+        row["best"], row["last"] = (max(done), done[-1]) if done else (None, None)
+        out.append(row)
+    return out, rounds
+
+
+def build_report(store: str | pathlib.Path, run: str, compare: Sequence[str] | None = None) -> str:
+    """The report page of ``run`` as one HTML string."""
+    cat = catalog_lib.Catalog(store)
+    info = run_info(cat, run)
+    policy = policy_scores(cat, run)
+    expert = expert_scores(cat, run, info.expert)
+    parts = [f"<h1>R²LPL run <code>{html.escape(run)}</code></h1>",
+             f'<p class="note">variant <b>{html.escape(info.variant)}</b> · preset '
+             f'{html.escape(str(info.config.get("preset")))} · rounds on <b>{html.escape(info.rounds_set)}</b> · '
+             f'expert = {html.escape(info.expert)} · store {html.escape(str(cat.root))}</p>']
+
+    parts.append("<h2>1. Score per round (Fig. 4)</h2>")
+    if policy:
+        parts.append(_img(png_data_uri(round_curve_figure(policy, expert)), "score per round"))
+    else:
+        parts.append('<p class="note">no evaluated round yet (scores of a checkpoint policy)</p>')
+
+    parts.append("<h2>2. Round table (Table II)</h2>")
+    cols = [("round", "round"), ("score", "score"), ("delta", "Δ base")] + [(h, h) for _, h in METRIC_COLUMNS] + [("n", "scenarios")]
+    for split, protocol in sorted({(r["split"], r["protocol"]) for r in policy}):
+        exp = next((e["score"] for e in expert if (e["split"], e["protocol"]) == (split, protocol)), None)
+        parts.append(f"<h3>{html.escape(split)} · {protocol}"
+                     + (f' <span class="note">(expert {exp:.2f})</span>' if exp is not None else "") + "</h3>")
+        parts.append(html_table(round_table_rows(policy, split, protocol), cols))
+    parts.append("<h3>data per round</h3>")
+    parts.append(html_table(data_per_round(cat, run), [("round", "round"), ("mined", "mined frames"),
+                                                         ("mined_scenarios", "mined scenarios"), ("targets", "targets kept"),
+                                                         ("discarded", "unrecoverable"), ("memory", "memory size")]))
+
+    parts.append("<h2>3. Data evolution (Fig. 7)</h2>")
+    retrieved, mem_reason, mem_source = retrieved_by_reason(cat, run), memory_by_reason(cat, run), memory_by_source(cat, run)
+    if retrieved or mem_reason:
+        parts.append(_img(png_data_uri(data_evolution_figure(retrieved, mem_reason, mem_source)), "data evolution"))
+    else:
+        parts.append('<p class="note">no targets or memory yet</p>')
+
+    parts.append("<h2>4. Backward transfer</h2>")
+    parts.append('<p class="note">The round-r policy on the scenarios mined in an earlier round s, against the score '
+                 "of round s's own policy on them: negative = forgotten.</p>")
+    parts.append(html_table(backward_transfer_rows(cat, run),
+                            [("round", "round r"), ("split", "split"), ("protocol", "protocol"),
+                             ("source_round", "mined in s"), ("num_scenarios", "scenarios"), ("score", "score now"),
+                             ("score_at_source", "score after s"), ("backward_transfer", "backward transfer")],
+                            left=("split", "protocol")))
+
+    parts.append(f"<h2>5. Variants (Table IV) · {html.escape(info.rounds_set)} · NR</h2>")
+    runs = compare_runs(cat, run, compare)
+    vrows, vrounds = variants_rows(variant_scores(cat, runs, info.rounds_set), runs)
+    exp_nr = next((e["score"] for e in expert if (e["split"], e["protocol"]) == (info.rounds_set, "NR")), None)
+    parts.append(f'<p class="note">runs: {html.escape(", ".join(runs))}'
+                 + (f" · expert {exp_nr:.2f}" if exp_nr is not None else "") + "</p>")
+    parts.append(html_table(vrows, [("run", "run"), ("variant", "variant")]
+                            + [(f"r{k}", "base" if k == 0 else f"round {k}") for k in vrounds]
+                            + [("best", "best"), ("last", "last")], left=("run", "variant")))
+
+    parts.append(f"<h2>6. Worst scenarios of the last policy · {html.escape(info.rounds_set)} · NR (Fig. 5/6)</h2>")
+    worst = worst_scenarios(cat, run, info.rounds_set)
+    parts.append(html_table(worst, [("round", "round"), ("scenario_id", "scenario"), ("scenario_type", "type"),
+                                    ("score", "score"), ("collisions", "collisions"), ("drivable", "drivable"),
+                                    ("progress", "progress")], left=("scenario_id", "scenario_type")))
+    pics, why = scenario_pictures(cat, run, info, worst) if worst else ([], None)
+    for caption, uri in pics:
+        parts.append(f"<figure>{_img(uri, caption)}<figcaption>{html.escape(caption)}</figcaption></figure>")
+    if why:
+        parts.append(f'<div class="missing"><b>Pictures missing:</b> {html.escape(why)}. This section draws with '
+                     "<code>r2lpl.tasks.pictures.mined_state_figure(row, scenario, road_map, library, out, cfg)</code> "
+                     "(a mined state and its candidates: Fig. 5) and <code>rollout_strip_figure(steps, targets, "
+                     "scenario, road_map, out)</code> (a rollout and its mined states: Fig. 6).</div>")
+
+    parts.append("<h2>7. Stage timing</h2>")
+    parts.append(html_table(stage_timing(cat, run), [("round", "round"), ("stage", "stage"), ("computed", "computed"),
+                                                     ("reused", "reused"), ("failed", "failed"), ("seconds", "seconds")],
+                            left=("stage",)))
+    body = "\n".join(parts)
+    return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>R²LPL report · {html.escape(run)}'
+            f"</title><style>{_CSS}</style></head><body>\n{body}\n</body></html>\n")
+
+
+def write_report(store: str | pathlib.Path, run: str, out: str | pathlib.Path,
+                 compare: Optional[Sequence[str]] = None) -> pathlib.Path:
+    """Write the page atomically; returns its path."""
+    out = pathlib.Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(build_report(store, run, compare), encoding="utf-8")
+    tmp.replace(out)
+    return out
+

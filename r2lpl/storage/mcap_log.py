@@ -1,0 +1,569 @@
+"""One scenario's drive as an MCAP file: Foxglove scene topics plus the exact arrays.
+
+A file holds two views of one ``DriveLog``:
+
+- topics Foxglove's 3D panel draws top-down, every entity in frame ``map``
+  (``foxglove.SceneUpdate`` unless said): ``/map`` (lanes and areas, once at t0),
+  ``/paths`` (the whole driven and logged ego paths, once at t0), ``/ego``, ``/agents``
+  (one cube per object per step, entity id = track id, lifetime one step), ``/plan`` (the
+  planned trajectory of each step), ``/traffic_lights`` (when a state changes) and ``/tf``
+  (``foxglove.FrameTransforms`` map → ego, so a panel can follow the ego);
+- the attachment ``drive.arrays`` (media type ``application/x-r2lpl-drive-arrays``):
+  every array of the log, bytes as written, so ``read_drive`` is an exact round trip.
+
+Log and publish times are the sim clock (``times_s`` in ns from the scenario's step 0),
+and every writer option is fixed, so one log always gives the same bytes.
+Depends on numpy, mcap (with zstandard) and protobuf only (no r2lpl module).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+import pathlib
+import struct
+import zlib
+
+import numpy as np
+import zstandard
+from foxglove_schemas_protobuf import Color_pb2, CubePrimitive_pb2, FrameTransform_pb2
+from foxglove_schemas_protobuf import FrameTransforms_pb2, LinePrimitive_pb2, Pose_pb2, Quaternion_pb2
+from foxglove_schemas_protobuf import SceneEntity_pb2, SceneUpdate_pb2, TriangleListPrimitive_pb2
+from foxglove_schemas_protobuf import Point3_pb2, Vector3_pb2
+from google.protobuf import duration_pb2, timestamp_pb2
+from mcap import records as mcap_records
+from mcap import stream_reader as mcap_stream_reader
+from mcap import writer as mcap_writer
+from mcap_protobuf import schema as mcap_schema
+
+FORMAT = "r2lpl.drive"
+FORMAT_VERSION = 1
+FRAME = "map"
+ARRAYS_ATTACHMENT = "drive.arrays"
+ARRAYS_MEDIA_TYPE = "application/x-r2lpl-drive-arrays"
+_ARRAYS_MAGIC = b"R2LPLDRV"
+_LIBRARY = f"r2lpl.storage.mcap_log/{FORMAT_VERSION}"  # fixed: no library versions in the bytes
+_CHUNK_SIZE = 256 * 1024  # [bytes] uncompressed; fixed so that chunking is reproducible
+PLAN_LINE_POINTS = 20  # poses of a plan drawn on /plan (the arrays keep all of them)
+_ARRAYS_ZSTD_LEVEL = 3  # level 10 saves ~5 % for 3x the time
+TOPICS = ("/map", "/paths", "/ego", "/agents", "/plan", "/traffic_lights", "/tf")
+
+# Object category codes are r2lpl.sim.types.ObjectCategory (EGO = 0 … GENERIC_OBJECT = 7);
+# colours follow r2lpl.sim.render.CATEGORY_COLOUR, heights [m] are for the 3D view only.
+CATEGORY_RGBA = {
+    0: (0.878, 0.192, 0.192, 1.0), 1: (0.290, 0.471, 0.710, 0.9), 2: (0.820, 0.478, 0.133, 0.9),
+    3: (0.482, 0.310, 0.639, 0.9), 4: (0.910, 0.349, 0.047, 0.9), 5: (0.525, 0.557, 0.588, 0.9),
+    6: (0.941, 0.549, 0.0, 0.9), 7: (0.286, 0.314, 0.341, 0.9),
+}
+CATEGORY_HEIGHT_M = {0: 1.8, 1: 1.6, 2: 1.8, 3: 1.5, 4: 0.7, 5: 1.0, 6: 1.5, 7: 1.0}
+POLYGON_RGBA = {
+    "drivable": (0.902, 0.902, 0.902, 1.0), "drivable_area": (0.851, 0.851, 0.851, 1.0),
+    "intersection": (0.812, 0.812, 0.812, 1.0), "carpark": (0.788, 0.839, 0.890, 1.0),
+    "walkway": (0.914, 0.886, 0.812, 1.0), "crosswalk": (1.0, 1.0, 1.0, 0.9),
+    "stop_line": (0.698, 0.133, 0.133, 1.0),
+}
+LIGHT_RGBA = {1: (0.169, 0.541, 0.243, 1.0), 2: (0.961, 0.624, 0.0, 1.0), 3: (0.788, 0.165, 0.165, 1.0)}
+
+
+class DriveLogError(ValueError):
+    """A drive log file that cannot be read (truncated, corrupt, not ours) or a bad DriveLog."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Boxes:
+    """Box tracks, shape (T,) (the ego) or (N, T) (objects) for every field.
+
+    x, y: box centre [m], heading [rad], length, width [m] (float64 or float32);
+    valid (bool): the object exists at that step.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    valid: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.x.shape
+
+
+@dataclasses.dataclass(frozen=True)
+class MapLayers:
+    """The map around a drive as plain polylines and polygons, map frame [m].
+
+    Lanes (L): centreline, left and right boundary (P, 2) each (a boundary may be (0, 2)),
+    ``is_connector`` and ``on_route`` (L,) bool. Polygons (K): ``polygon_kinds`` is
+    ``"drivable"`` (the union of lanes and drivable areas) or a map-area kind (crosswalk,
+    intersection, walkway, carpark, stop_line, drivable_area); ``polygon_exteriors`` (P, 2)
+    rings (closed: first point repeated last), holes (P, 2) with ``hole_polygon`` (M,) int64
+    naming their polygon, and ``polygon_triangles`` (Q, 3) int64: a triangulation of each
+    polygon (holes cut out) for viewers, indices into ``polygon_vertices(k)``.
+    """
+
+    lane_ids: list[str]
+    centerlines: list[np.ndarray]
+    left_boundaries: list[np.ndarray]
+    right_boundaries: list[np.ndarray]
+    is_connector: np.ndarray
+    on_route: np.ndarray
+    polygon_kinds: list[str]
+    polygon_exteriors: list[np.ndarray]
+    polygon_holes: list[np.ndarray]
+    hole_polygon: np.ndarray
+    polygon_triangles: list[np.ndarray]
+
+    def polygon_vertices(self, k: int) -> np.ndarray:
+        """(V, 2) polygon k's exterior ring then its holes' rings, as stored, concatenated."""
+        rings = [self.polygon_exteriors[k]] + [h for h, o in zip(self.polygon_holes, self.hole_polygon) if o == k]
+        return np.concatenate(rings, axis=0)
+
+    @classmethod
+    def empty(cls) -> "MapLayers":
+        return cls([], [], [], [], np.zeros(0, bool), np.zeros(0, bool), [], [], [],
+                   np.zeros(0, np.int64), [])
+
+
+@dataclasses.dataclass(frozen=True)
+class DriveLog:
+    """One scenario's drive (no batch axis). T steps, N objects (the ego excluded), H plan poses.
+
+    times_s (T,) [s] from the scenario's step 0; simulated (T,) bool: steps the simulator
+    drove (before them the ego is its log); ego Boxes (T,) as driven; ego_speed_mps (T,);
+    expert Boxes (T,) or None: the logged ego; agents Boxes (N, T) as simulated, with
+    agent_ids (N,) and agent_categories (N,) int8 (sim.types.ObjectCategory codes);
+    light_lanes (K,) int64 index into ``map`` lanes, light_states (K, T) int8
+    (sim.types.TrafficLight); plan_poses (T, H, 3) rear-axle x, y [m], heading [rad] in the
+    map frame, plan_times_s (H,) [s] after each step, plan_valid (T,) bool: steps with a plan
+    (all three None when plans were not recorded); metadata: free-form strings (planner, …).
+    """
+
+    scenario_id: str
+    scenario_type: str
+    map_id: str
+    dt_s: float
+    times_s: np.ndarray
+    simulated: np.ndarray
+    ego: Boxes
+    ego_speed_mps: np.ndarray
+    expert: Boxes | None
+    agents: Boxes
+    agent_ids: list[str]
+    agent_categories: np.ndarray
+    map: MapLayers
+    light_lanes: np.ndarray
+    light_states: np.ndarray
+    plan_poses: np.ndarray | None = None
+    plan_times_s: np.ndarray | None = None
+    plan_valid: np.ndarray | None = None
+    metadata: dict[str, str] = dataclasses.field(default_factory=dict)
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.times_s.shape[0])
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.agents.shape[0])
+
+    @property
+    def has_plans(self) -> bool:
+        return self.plan_poses is not None
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every array of the log by a flat name (ragged lists as ``.points`` + ``.offsets``)."""
+        return _flatten(self)[1]
+
+    def validate(self) -> None:
+        """Raise DriveLogError naming the first field whose shape or dtype is inconsistent."""
+        _validate(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# flat arrays <-> DriveLog
+
+_BOX_FIELDS = tuple(f.name for f in dataclasses.fields(Boxes))
+_RAGGED = ("centerlines", "left_boundaries", "right_boundaries", "polygon_exteriors",
+           "polygon_holes", "polygon_triangles")
+_RAGGED_TAIL = {"polygon_triangles": (3,)}  # the rest are (P, 2) points [m]
+_ALLOWED_DTYPES = {"<f8", "<f4", "|b1", "|i1", "<i8"}
+
+
+def _ragged(parts: list[np.ndarray], name: str, tail: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    dtypes = {np.asarray(p).dtype for p in parts}
+    if len(dtypes) > 1:
+        raise DriveLogError(f"map.{name}: one dtype for every part, got {sorted(map(str, dtypes))}")
+    dtype = dtypes.pop() if dtypes else np.dtype(np.int64 if name == "polygon_triangles" else np.float64)
+    for i, p in enumerate(parts):
+        if p.ndim != 1 + len(tail) or p.shape[1:] != tail:
+            raise DriveLogError(f"map.{name}[{i}]: shape {p.shape}, expected (P, {', '.join(map(str, tail))})")
+    points = np.concatenate(parts, axis=0) if parts else np.zeros((0,) + tail, dtype)
+    offsets = np.cumsum([0] + [len(p) for p in parts]).astype(np.int64)
+    return points, offsets
+
+
+def _flatten(log: DriveLog) -> tuple[dict, dict[str, np.ndarray]]:
+    header = {
+        "scenario_id": log.scenario_id, "scenario_type": log.scenario_type, "map_id": log.map_id,
+        "dt_s": float(log.dt_s), "agent_ids": list(log.agent_ids), "lane_ids": list(log.map.lane_ids),
+        "polygon_kinds": list(log.map.polygon_kinds), "has_expert": log.expert is not None,
+        "has_plans": log.has_plans, "metadata": dict(log.metadata),
+    }
+    arrays: dict[str, np.ndarray] = {
+        "times_s": log.times_s, "simulated": log.simulated, "ego_speed_mps": log.ego_speed_mps,
+        "agent_categories": log.agent_categories, "light_lanes": log.light_lanes,
+        "light_states": log.light_states, "map.is_connector": log.map.is_connector,
+        "map.on_route": log.map.on_route, "map.hole_polygon": log.map.hole_polygon,
+    }
+    for group in ("ego", "expert", "agents"):
+        boxes = getattr(log, group)
+        if boxes is not None:
+            arrays.update({f"{group}.{f}": getattr(boxes, f) for f in _BOX_FIELDS})
+    for name in _RAGGED:
+        points, offsets = _ragged(list(getattr(log.map, name)), name, _RAGGED_TAIL.get(name, (2,)))
+        arrays[f"map.{name}.points"] = points
+        arrays[f"map.{name}.offsets"] = offsets
+    if log.has_plans:
+        arrays.update({"plan_poses": log.plan_poses, "plan_times_s": log.plan_times_s,
+                       "plan_valid": log.plan_valid})
+    return header, {k: np.asarray(v) for k, v in arrays.items()}
+
+
+def _unflatten(header: dict, arrays: dict[str, np.ndarray]) -> DriveLog:
+    def boxes(group: str) -> Boxes:
+        return Boxes(**{f: arrays[f"{group}.{f}"] for f in _BOX_FIELDS})
+
+    def ragged(name: str) -> list[np.ndarray]:
+        pts, off = arrays[f"map.{name}.points"], arrays[f"map.{name}.offsets"]
+        return [pts[off[i]:off[i + 1]] for i in range(len(off) - 1)]
+
+    layers = MapLayers(
+        lane_ids=list(header["lane_ids"]), centerlines=ragged("centerlines"),
+        left_boundaries=ragged("left_boundaries"), right_boundaries=ragged("right_boundaries"),
+        is_connector=arrays["map.is_connector"], on_route=arrays["map.on_route"],
+        polygon_kinds=list(header["polygon_kinds"]), polygon_exteriors=ragged("polygon_exteriors"),
+        polygon_holes=ragged("polygon_holes"), hole_polygon=arrays["map.hole_polygon"],
+        polygon_triangles=ragged("polygon_triangles"))
+    plans = header["has_plans"]
+    return DriveLog(
+        scenario_id=header["scenario_id"], scenario_type=header["scenario_type"],
+        map_id=header["map_id"], dt_s=float(header["dt_s"]), times_s=arrays["times_s"],
+        simulated=arrays["simulated"], ego=boxes("ego"), ego_speed_mps=arrays["ego_speed_mps"],
+        expert=boxes("expert") if header["has_expert"] else None, agents=boxes("agents"),
+        agent_ids=list(header["agent_ids"]), agent_categories=arrays["agent_categories"],
+        map=layers, light_lanes=arrays["light_lanes"], light_states=arrays["light_states"],
+        plan_poses=arrays["plan_poses"] if plans else None,
+        plan_times_s=arrays["plan_times_s"] if plans else None,
+        plan_valid=arrays["plan_valid"] if plans else None, metadata=dict(header["metadata"]))
+
+
+def _validate(log: DriveLog) -> None:
+    t = log.times_s.shape
+    if log.times_s.ndim != 1:
+        raise DriveLogError(f"times_s: shape {t}, expected (T,)")
+    n = len(log.agent_ids)
+    expect = {"simulated": t, "ego_speed_mps": t, "agent_categories": (n,),
+              "light_states": (len(log.light_lanes),) + t, "map.is_connector": (len(log.map.lane_ids),),
+              "map.on_route": (len(log.map.lane_ids),)}
+    for g, shape in (("ego", t), ("expert", t), ("agents", (n,) + t)):
+        expect.update({f"{g}.{f}": shape for f in _BOX_FIELDS})
+    if log.has_plans:
+        if log.plan_times_s is None or log.plan_valid is None or log.plan_poses.ndim != 3:
+            raise DriveLogError("plan_poses, plan_times_s and plan_valid: give all three or none")
+        expect.update({"plan_poses": t + (len(log.plan_times_s), 3), "plan_valid": t})
+    _, arrays = _flatten(log)
+    for name, a in arrays.items():
+        if a.dtype.str not in _ALLOWED_DTYPES:
+            raise DriveLogError(f"{name}: dtype {a.dtype} is not one of float64, float32, bool, int8, int64")
+        if name in expect and a.shape != expect[name]:
+            raise DriveLogError(f"{name}: shape {a.shape}, expected {expect[name]}")
+        is_flag = name.endswith("valid") or name in ("simulated", "map.is_connector", "map.on_route")
+        if is_flag != (a.dtype == bool):
+            raise DriveLogError(f"{name}: dtype {a.dtype}, expected {'bool' if is_flag else 'numbers'}")
+    if len(log.map.polygon_exteriors) != len(log.map.polygon_kinds) or \
+            len(log.map.polygon_triangles) != len(log.map.polygon_kinds):
+        raise DriveLogError("map: polygon_kinds, polygon_exteriors and polygon_triangles differ in length")
+    if len(log.map.hole_polygon) != len(log.map.polygon_holes):
+        raise DriveLogError("map: hole_polygon and polygon_holes differ in length")
+    for k, tri in enumerate(log.map.polygon_triangles):
+        if len(tri) and (tri.min() < 0 or tri.max() >= len(log.map.polygon_vertices(k))):
+            raise DriveLogError(f"map.polygon_triangles[{k}]: index outside the polygon's vertices")
+    for j, lane in enumerate(log.light_lanes):
+        if not 0 <= lane < len(log.map.lane_ids):
+            raise DriveLogError(f"light_lanes[{j}]: lane {lane} is not in the map's {len(log.map.lane_ids)} lanes")
+    if not (len(log.map.centerlines) == len(log.map.left_boundaries) == len(log.map.right_boundaries)
+            == len(log.map.lane_ids)):
+        raise DriveLogError("map: lane_ids, centerlines and boundaries differ in length")
+
+
+def _pack_arrays(header: dict, arrays: dict[str, np.ndarray]) -> bytes:
+    """magic, u32 version, u32 header length, JSON header (8-aligned), then the zstd-compressed
+    payload: each array's bytes (C order, little-endian, 8-aligned) at the offset its header
+    entry names."""
+    table, blobs, offset = [], [], 0
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        data = a.tobytes()
+        table.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset,
+                      "nbytes": len(data)})
+        pad = -len(data) % 8
+        blobs.append(data + b"\0" * pad)
+        offset += len(data) + pad
+    payload = b"".join(blobs)
+    meta = dict(header, format=FORMAT, version=FORMAT_VERSION, arrays=table, codec="zstd",
+                payload_bytes=len(payload), payload_crc32=zlib.crc32(payload))
+    payload = zstandard.ZstdCompressor(level=_ARRAYS_ZSTD_LEVEL).compress(payload)
+    text = json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    return _ARRAYS_MAGIC + struct.pack("<II", FORMAT_VERSION, len(text)) + text + payload
+
+
+def _unpack_arrays(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
+    if data[:8] != _ARRAYS_MAGIC or len(data) < 16:
+        raise ValueError(f"attachment {ARRAYS_ATTACHMENT} does not start with {_ARRAYS_MAGIC!r}")
+    version, n = struct.unpack("<II", data[8:16])
+    if version != FORMAT_VERSION:
+        raise ValueError(f"drive arrays version {version}, this code reads {FORMAT_VERSION}")
+    header = json.loads(data[16:16 + n])
+    try:
+        payload = zstandard.ZstdDecompressor().decompress(data[16 + n:], max_output_size=header["payload_bytes"])
+    except zstandard.ZstdError as e:
+        raise ValueError(f"attachment {ARRAYS_ATTACHMENT}: cannot decompress ({e})") from None
+    if len(payload) != header["payload_bytes"] or zlib.crc32(payload) != header["payload_crc32"]:
+        raise ValueError(f"attachment {ARRAYS_ATTACHMENT}: checksum mismatch")
+    arrays = {}
+    for e in header.pop("arrays"):
+        if e["dtype"] not in _ALLOWED_DTYPES or e["offset"] + e["nbytes"] > len(payload):
+            raise ValueError(f"array {e['name']}: bad dtype or extent")
+        raw = payload[e["offset"]:e["offset"] + e["nbytes"]]
+        arrays[e["name"]] = np.frombuffer(raw, dtype=np.dtype(e["dtype"])).reshape(e["shape"]).copy()
+    return header, arrays
+
+
+# ---------------------------------------------------------------------------------------------
+# Foxglove scene messages
+
+def _ns(t_s: float) -> int:
+    return int(round(float(t_s) * 1e9))
+
+
+def _stamp(ns: int) -> timestamp_pb2.Timestamp:
+    return timestamp_pb2.Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def _duration(ns: int) -> duration_pb2.Duration:
+    return duration_pb2.Duration(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def _color(rgba) -> Color_pb2.Color:
+    return Color_pb2.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+
+
+def _pose(x: float, y: float, z: float, heading: float) -> Pose_pb2.Pose:
+    return Pose_pb2.Pose(position=Vector3_pb2.Vector3(x=x, y=y, z=z),
+                         orientation=Quaternion_pb2.Quaternion(z=np.sin(heading / 2), w=np.cos(heading / 2)))
+
+
+def _line(xy: np.ndarray, rgba, thickness: float, z: float = 0.0, loop: bool = False
+          ) -> LinePrimitive_pb2.LinePrimitive:
+    kind = LinePrimitive_pb2.LinePrimitive.LINE_LOOP if loop else LinePrimitive_pb2.LinePrimitive.LINE_STRIP
+    return LinePrimitive_pb2.LinePrimitive(  # z in the pose: points carry x, y only (smaller)
+        type=kind, pose=_pose(0.0, 0.0, z, 0.0), thickness=thickness, scale_invariant=False,
+        points=[Point3_pb2.Point3(x=float(p[0]), y=float(p[1])) for p in xy], color=_color(rgba))
+
+
+def _entity(ns: int, entity_id: str, lifetime_ns: int = 0, **primitives) -> SceneEntity_pb2.SceneEntity:
+    return SceneEntity_pb2.SceneEntity(timestamp=_stamp(ns), frame_id=FRAME, id=entity_id,
+                                       lifetime=_duration(lifetime_ns), **primitives)
+
+
+def _cube(x, y, heading, length, width, category: int) -> CubePrimitive_pb2.CubePrimitive:
+    h = CATEGORY_HEIGHT_M.get(category, 1.0)
+    return CubePrimitive_pb2.CubePrimitive(
+        pose=_pose(float(x), float(y), h / 2, float(heading)),
+        size=Vector3_pb2.Vector3(x=float(length), y=float(width), z=h),
+        color=_color(CATEGORY_RGBA.get(category, CATEGORY_RGBA[7])))
+
+
+def _map_update(log: DriveLog, ns: int) -> SceneUpdate_pb2.SceneUpdate:
+    m = log.map
+    entities = []
+    for kind in sorted(set(m.polygon_kinds)):  # one entity per polygon kind, drawn under the lanes
+        idx = [i for i, k in enumerate(m.polygon_kinds) if k == kind]
+        z = -0.05 if kind == "drivable" else -0.03
+        verts, tris, base = [], [], 0
+        for i in idx:
+            v = m.polygon_vertices(i)
+            verts.append(v)
+            tris.append(np.asarray(m.polygon_triangles[i], dtype=np.int64).reshape(-1) + base)
+            base += len(v)
+        pts = np.concatenate(verts)
+        tri = TriangleListPrimitive_pb2.TriangleListPrimitive(
+            pose=_pose(0.0, 0.0, z, 0.0), color=_color(POLYGON_RGBA.get(kind, (0.867, 0.867, 0.867, 1.0))),
+            points=[Point3_pb2.Point3(x=float(p[0]), y=float(p[1])) for p in pts],
+            indices=np.concatenate(tris).tolist())
+        outlines = [_line(m.polygon_exteriors[i], (0.6, 0.6, 0.6, 1.0), 0.1, z + 0.01, loop=True)
+                    for i in idx] if kind == "crosswalk" else []
+        entities.append(_entity(ns, f"area/{kind}", triangles=[tri], lines=outlines))
+    bounds, centres, route = [], [], []
+    for i in range(len(m.lane_ids)):
+        c = m.centerlines[i]
+        if len(c) >= 2:
+            grey = (0.678, 0.710, 0.741, 1.0)
+            (route if m.on_route[i] else centres).append(
+                _line(c, (0.184, 0.620, 0.267, 1.0) if m.on_route[i] else grey,
+                      0.3 if m.on_route[i] else 0.1, 0.02 if m.on_route[i] else 0.01))
+        if not m.is_connector[i]:
+            bounds += [_line(b, (0.525, 0.557, 0.588, 1.0), 0.08, 0.0)
+                       for b in (m.left_boundaries[i], m.right_boundaries[i]) if len(b) >= 2]
+    entities += [_entity(ns, "lanes/boundaries", lines=bounds), _entity(ns, "lanes/centerlines", lines=centres),
+                 _entity(ns, "lanes/route", lines=route)]
+    return SceneUpdate_pb2.SceneUpdate(entities=entities)
+
+
+def _paths_update(log: DriveLog, ns: int) -> SceneUpdate_pb2.SceneUpdate:
+    ents = []
+    drive = log.simulated & log.ego.valid
+    if drive.any():
+        xy = np.stack([log.ego.x[drive], log.ego.y[drive]], -1)
+        ents.append(_entity(ns, "ego/driven", lines=[_line(xy, CATEGORY_RGBA[0], 0.25, 0.05)]))
+    if log.expert is not None and log.expert.valid.any():
+        v = log.expert.valid
+        xy = np.stack([log.expert.x[v], log.expert.y[v]], -1)
+        ents.append(_entity(ns, "ego/expert", lines=[_line(xy, (0.110, 0.494, 0.839, 1.0), 0.15, 0.04)]))
+    return SceneUpdate_pb2.SceneUpdate(entities=ents)
+
+
+def _scene_messages(log: DriveLog):
+    """(topic, log_time_ns, message) in time order; per step: /tf, /ego, /agents, /plan, lights."""
+    times = [_ns(t) for t in log.times_s]
+    life = _ns(log.dt_s)  # per-step entities live one step unless renewed
+    t0 = times[0] if times else 0
+    yield "/map", t0, _map_update(log, t0)
+    yield "/paths", t0, _paths_update(log, t0)
+    ego, ag = log.ego, log.agents
+    cats = [int(c) for c in log.agent_categories]
+    last_lights = None
+    if log.has_plans:  # the drawn plan: at most PLAN_LINE_POINTS poses, always the last one
+        h = log.plan_poses.shape[1]
+        plan_idx = np.unique(np.r_[np.arange(0, h, max(1, -(-h // PLAN_LINE_POINTS))), h - 1]) if h else []
+    for k, ns in enumerate(times):
+        if ego.valid[k]:
+            yield "/tf", ns, FrameTransforms_pb2.FrameTransforms(transforms=[FrameTransform_pb2.FrameTransform(
+                timestamp=_stamp(ns), parent_frame_id=FRAME, child_frame_id="ego",
+                translation=Vector3_pb2.Vector3(x=float(ego.x[k]), y=float(ego.y[k])),
+                rotation=_pose(0, 0, 0, float(ego.heading[k])).orientation)])
+            yield "/ego", ns, SceneUpdate_pb2.SceneUpdate(entities=[_entity(
+                ns, "ego", life, cubes=[_cube(ego.x[k], ego.y[k], ego.heading[k], ego.length[k], ego.width[k], 0)])])
+        idx = np.flatnonzero(ag.valid[:, k])
+        yield "/agents", ns, SceneUpdate_pb2.SceneUpdate(entities=[_entity(
+            ns, log.agent_ids[i], life, cubes=[_cube(ag.x[i, k], ag.y[i, k], ag.heading[i, k],
+                                                    ag.length[i, k], ag.width[i, k], cats[i])]) for i in idx])
+        if log.has_plans and log.plan_valid[k]:
+            yield "/plan", ns, SceneUpdate_pb2.SceneUpdate(entities=[_entity(
+                ns, "plan", life, lines=[_line(log.plan_poses[k, plan_idx, :2], (0.969, 0.514, 0.675, 1.0),
+                                               0.3, 0.1)])])
+        lights = tuple(int(s) for s in log.light_states[:, k])
+        if len(lights) and lights != last_lights:
+            ents = []
+            for j, lane in enumerate(log.light_lanes):
+                c = log.map.centerlines[int(lane)]
+                rgba = LIGHT_RGBA.get(lights[j], (0.5, 0.5, 0.5, 0.6))
+                ents.append(_entity(ns, f"light/{log.map.lane_ids[int(lane)]}",
+                                    lines=[_line(c[:2], rgba, 0.8, 0.15)] if len(c) >= 2 else []))
+            yield "/traffic_lights", ns, SceneUpdate_pb2.SceneUpdate(entities=ents)
+            last_lights = lights
+
+
+# ---------------------------------------------------------------------------------------------
+# write / read
+
+def encode_drive(log: DriveLog) -> bytes:
+    """The MCAP bytes of one drive log (what ``write_drive`` puts in the file)."""
+    _validate(log)
+    header, arrays = _flatten(log)
+    buf = io.BytesIO()
+    w = mcap_writer.Writer(buf, chunk_size=_CHUNK_SIZE, compression=mcap_writer.CompressionType.ZSTD,
+                           enable_crcs=True, enable_data_crcs=True)
+    w.start(profile="", library=_LIBRARY)
+    t0 = _ns(log.times_s[0]) if log.num_steps else 0
+    w.add_metadata("r2lpl.drive", {"format": FORMAT, "version": str(FORMAT_VERSION),
+                                   "scenario_id": log.scenario_id, "scenario_type": log.scenario_type,
+                                   "map_id": log.map_id, "dt_s": repr(float(log.dt_s)),
+                                   **{f"meta.{k}": str(v) for k, v in sorted(log.metadata.items())}})
+    w.add_attachment(create_time=0, log_time=t0, name=ARRAYS_ATTACHMENT, media_type=ARRAYS_MEDIA_TYPE,
+                     data=_pack_arrays(header, arrays))
+    channels: dict[str, int] = {}
+    for topic, ns, msg in _scene_messages(log):
+        if topic not in channels:
+            schema_id = mcap_schema.register_schema(w, type(msg))
+            channels[topic] = w.register_channel(topic=topic, message_encoding="protobuf", schema_id=schema_id)
+        w.add_message(channel_id=channels[topic], log_time=ns, publish_time=ns,
+                      data=msg.SerializeToString(deterministic=True))
+    w.finish()
+    return buf.getvalue()
+
+
+def write_drive(path: str | os.PathLike, log: DriveLog) -> pathlib.Path:
+    """Write ``log`` as MCAP at ``path`` atomically (``<path>.tmp``, fsync, rename)."""
+    path = pathlib.Path(path)
+    data = encode_drive(log)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def read_drive(path: str | os.PathLike) -> DriveLog:
+    """Read a file written by ``write_drive`` back to its DriveLog (arrays byte for byte).
+
+    The whole file is checked (magic, every record, chunk and data CRCs, the arrays'
+    checksum); anything wrong raises one DriveLogError naming the file and the problem.
+    """
+    path = pathlib.Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise DriveLogError(f"{path}: cannot read ({e.strerror or e})") from None
+    magic = mcap_writer.MCAP0_MAGIC
+    if data[:len(magic)] != magic:
+        raise DriveLogError(f"{path}: not an MCAP file (bad magic); write it with r2lpl's write_drive")
+    if len(data) < 2 * len(magic) or data[-len(magic):] != magic:
+        raise DriveLogError(f"{path}: truncated MCAP file (no footer: the write did not finish); "
+                            "write it again")
+    attachment, footer = None, None
+    try:
+        for record in mcap_stream_reader.StreamReader(io.BytesIO(data), validate_crcs=True).records:
+            if isinstance(record, mcap_records.Attachment) and record.name == ARRAYS_ATTACHMENT:
+                attachment = record
+            elif isinstance(record, mcap_records.Footer):
+                footer = record
+    except Exception as e:  # the mcap reader raises many kinds on corrupt bytes
+        raise DriveLogError(f"{path}: corrupt MCAP file ({type(e).__name__}: {e}); write it again") from None
+    if footer is None:
+        raise DriveLogError(f"{path}: truncated MCAP file (no footer record); write it again")
+    # The stream reader checks chunk and data-section CRCs; the summary's CRC is checked here
+    # (it covers the summary and the footer up to the CRC field, magic excluded).
+    end = len(data) - len(magic) - 4
+    if footer.summary_crc != 0 and footer.summary_start and \
+            zlib.crc32(data[footer.summary_start:end]) != footer.summary_crc:
+        raise DriveLogError(f"{path}: corrupt MCAP file (summary CRC mismatch); write it again")
+    if attachment is None:
+        raise DriveLogError(f"{path}: MCAP file without the {ARRAYS_ATTACHMENT!r} attachment: "
+                            "not a drive log written by r2lpl's write_drive")
+    try:
+        header, arrays = _unpack_arrays(bytes(attachment.data))
+        if header.get("format") != FORMAT:
+            raise ValueError(f"format {header.get('format')!r}, expected {FORMAT!r}")
+        log = _unflatten(header, arrays)
+        _validate(log)
+    except (ValueError, KeyError, TypeError) as e:
+        raise DriveLogError(f"{path}: bad {ARRAYS_ATTACHMENT} attachment ({e}); write it again") from None
+    return log

@@ -1,0 +1,175 @@
+"""Stage `pretrain`: the base planner pi_0 by imitation of the expert (METHOD.md §1-3).
+
+Thin wrappers over the model package (issue 4), each a resumable stage of round 0:
+1. `make_anchors`: k-means anchor library over the training set's expert futures
+   (``pretrain/anchors.npz``; model.anchors);
+2. `make_samples`: expert-state samples, split train/val by scenario
+   (``pretrain/samples-train.npz``, ``samples-val.npz``; model.samples.expert_samples,
+   held-out scenarios by model.train.split_holdout);
+3. `train_planner`: model.train.pretrain → ``train/checkpoint.pt`` (model.checkpoint format).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import shutil
+from typing import TYPE_CHECKING, Any
+
+import pydantic
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from r2lpl.tasks import common
+from r2lpl.tasks import scenarios as scenarios_task
+
+if TYPE_CHECKING:
+    from r2lpl.pipeline import config as config_lib
+
+ROUND = 0  # pi_0 is the input of round 1
+
+
+class PretrainRef(pydantic.BaseModel):
+    model_config = pydantic.ConfigDict(frozen=True)
+
+    anchors: common.ArtifactRef
+    samples_train: common.ArtifactRef
+    samples_val: common.ArtifactRef | None
+    checkpoint: common.ArtifactRef
+
+
+def _section(cfg: "config_lib.PretrainConfig", *fields: str) -> dict:
+    return {k: v for k, v in cfg.key_section().items() if k in fields}
+
+
+def make_anchors(root: str, run: str, scen: scenarios_task.ScenarioSetRef,
+                 cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
+    from r2lpl.model import anchors, train
+
+    st, cat = common.open_store(root)
+
+    def compute(key: str) -> list[common.ArtifactRef]:
+        lib = train.build_library(scenarios_task.load_set(root, scen), anchors.PRESET_K[cfg.preset], seed=cfg.seed,
+                                  stride_steps=cfg.stride_steps)
+        rel = st.artifact_path(run, ROUND, "pretrain", "anchors", ext="npz")
+        anchors.save_library(lib, st.abspath(rel))  # atomic
+        return [common.register(cat, run=run, round_=ROUND, stage="anchors", shard=None, name="anchors",
+                                file=common.file_of(st, rel, lib.size), key=key, fmt="npz")]
+
+    res = common.run_stage(root, run=run, round_=ROUND, stage="anchors", section=_section(cfg, "preset", "seed", "stride_steps"),
+                           inputs=[scen.sha256], compute=compute)
+    return res.files[0]
+
+
+def planner_config(preset: str, library):
+    """The preset's PlannerConfig, sized to the library (a small set may give fewer anchors)."""
+    from r2lpl.model import planner
+
+    planner_cfg = planner.PlannerConfig.preset(preset)
+    if planner_cfg.num_anchors != library.size:
+        planner_cfg = dataclasses.replace(planner_cfg, num_anchors=library.size)
+    return planner_cfg
+
+
+def holdout_every(val_fraction: float) -> int:
+    """model.train.split_holdout's ``every`` for a validation fraction (0: a huge period)."""
+    return max(2, int(round(1.0 / val_fraction))) if val_fraction > 0 else 10**9
+
+
+def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, anchors_ref: common.ArtifactRef,
+                 cfg: "config_lib.PretrainConfig") -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
+    from r2lpl.model import anchors, samples, targets, train
+
+    st, cat = common.open_store(root)
+
+    def compute(key: str) -> list[common.ArtifactRef]:
+        train_set, val_set = train.split_holdout(scenarios_task.load_set(root, scen), holdout_every(cfg.val_fraction))
+        library = anchors.load_library(st.abspath(anchors_ref.rel_path))
+        feature_cfg = planner_config(cfg.preset, library).features
+        out = []
+        for part_name, part_set in (("train", train_set), ("val", val_set)):
+            if not len(part_set):  # a one-scenario set holds nothing out: no validation samples
+                continue
+            part = samples.expert_samples(part_set, library, feature_cfg, targets.TargetConfig(),
+                                          stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers)
+            rel = st.artifact_path(run, ROUND, "pretrain", "samples", shard=part_name, ext="npz")
+            part.save(st.abspath(rel))  # atomic
+            out.append(common.register(cat, run=run, round_=ROUND, stage="samples", shard=part_name, name="samples",
+                                       file=common.file_of(st, rel, len(part)), key=key, fmt="npz"))
+        return out
+
+    res = common.run_stage(root, run=run, round_=ROUND, stage="samples",
+                           section=_section(cfg, "preset", "stride_steps", "val_fraction"),
+                           inputs=[scen.sha256, anchors_ref.sha256], compute=compute)
+    val = [f for f in res.files if f.rel_path.endswith("/samples-val.npz")]
+    return res.file("/samples-train.npz"), (val[0] if val else None)
+
+
+def train_config(cfg: "config_lib.PretrainConfig") -> Any:
+    """model.train.TrainConfig from the section: its named fields where TrainConfig has them,
+    then ``train:`` passed through (an unknown field there is refused by TrainConfig)."""
+    from r2lpl.model import train
+
+    names = (set(getattr(train.TrainConfig, "model_fields", {}))
+             or {f.name for f in dataclasses.fields(train.TrainConfig)})
+    ours = {ours_name: getattr(cfg, k) for k, ours_name in (("epochs", "epochs"), ("batch_size", "batch_size"),
+                                                           ("learning_rate", "lr"), ("seed", "seed"))
+            if ours_name in names}
+    return train.TrainConfig(**{**ours, **cfg.train})
+
+
+def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_train: common.ArtifactRef,
+                  samples_val: common.ArtifactRef | None, cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
+    from r2lpl.model import anchors, samples, train
+
+    st, cat = common.open_store(root)
+    log = common.logger()
+
+    def compute(key: str) -> list[common.ArtifactRef]:
+        library = anchors.load_library(st.abspath(anchors_ref.rel_path))
+        planner_cfg = planner_config(cfg.preset, library)
+        rel = st.artifact_path(run, ROUND, "train", "checkpoint", ext="pt")
+        work = pathlib.Path(st.abspath(rel)).with_name(f".pretrain-{key[:12]}")
+        shutil.rmtree(work, ignore_errors=True)
+        result = train.pretrain(samples.SampleSet.load(st.abspath(samples_train.rel_path)),
+                                samples.SampleSet.load(st.abspath(samples_val.rel_path)) if samples_val else None,
+                                library, planner_cfg,
+                                train_config(cfg), work,
+                                on_progress=None)
+        log.info("pretrain: %d steps, train loss %.4f, %.0f samples/s", result.steps, result.train_loss,
+                 result.samples_per_s)
+        os.replace(result.checkpoint_path, st.abspath(rel))  # same folder tree: an atomic rename
+        shutil.rmtree(work, ignore_errors=True)
+        return [common.register(cat, run=run, round_=ROUND, stage="train", shard=None, name="checkpoint",
+                                file=common.file_of(st, rel), key=key, fmt="pt")]
+
+    res = common.run_stage(root, run=run, round_=ROUND, stage="train",
+                           section=_section(cfg, "preset", "epochs", "batch_size", "learning_rate", "seed", "train"),
+                           inputs=[anchors_ref.sha256, samples_train.sha256] + ([samples_val.sha256] if samples_val else []),
+                           compute=compute)
+    return res.files[0]
+
+
+# ----------------------------------------------------------------------------- Prefect tasks
+
+
+@task(name="anchors", cache_policy=NO_CACHE)
+def anchors_task(root: str, run: str, scen: scenarios_task.ScenarioSetRef,
+                 cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
+    """K-means anchor library of the training set."""
+    return make_anchors(root, run, scen, cfg)
+
+
+@task(name="expert-samples", cache_policy=NO_CACHE)
+def samples_task(root: str, run: str, scen: scenarios_task.ScenarioSetRef, anchors_ref: common.ArtifactRef,
+                 cfg: "config_lib.PretrainConfig") -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
+    """Expert-state samples (train, val)."""
+    return make_samples(root, run, scen, anchors_ref, cfg)
+
+
+@task(name="pretrain", cache_policy=NO_CACHE)
+def train_task(root: str, run: str, anchors_ref: common.ArtifactRef, samples_train: common.ArtifactRef,
+               samples_val: common.ArtifactRef | None, cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
+    """Imitation pretraining → the base checkpoint."""
+    return train_planner(root, run, anchors_ref, samples_train, samples_val, cfg)

@@ -1,0 +1,88 @@
+"""The anchor-score loss (METHOD.md §3) on hand-computed cases, and the candidate subsets."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from r2lpl.model import losses
+
+
+def test_loss_matches_a_hand_computed_case() -> None:
+    # z = [1, 2, 0, -1], y = [0.5, 0.25, 0, 0], eps = 1, lambda_kl = 0.1
+    # teacher i* = 0 (largest y); q^Y = [2/3, 1/3] over the positives {0, 1}
+    # log-sum-exp(z) = log(e + e^2 + 1 + e^-1) = log(11.4752...) = 2.44019...
+    # -log q^θ_0 = 2.44019 - 1 = 1.44019
+    # KL = 2/3 (log 2/3 - (1 - 2.44019)) + 1/3 (log 1/3 - (2 - 2.44019))
+    #    = 2/3 (-0.40547 + 1.44019) + 1/3 (-1.09861 + 0.44019) = 0.68981 - 0.21947 = 0.47034
+    # L = 1.44019 + 0.1 * 0.47034 = 1.48722
+    lse = math.log(math.e + math.e ** 2 + 1 + math.e ** -1)
+    kl = 2 / 3 * (math.log(2 / 3) - (1 - lse)) + 1 / 3 * (math.log(1 / 3) - (2 - lse))
+    expected = (lse - 1) + 0.1 * kl
+    assert expected == pytest.approx(1.48722, abs=1e-5)
+    z = torch.tensor([[1.0, 2.0, 0.0, -1.0]], dtype=torch.float64)
+    y = torch.tensor([[0.5, 0.25, 0.0, 0.0]], dtype=torch.float64)
+    loss, teacher = losses.anchor_score_loss(z, y, torch.ones(1, 4, dtype=torch.bool), eps=1.0, lambda_kl=0.1)
+    assert teacher.tolist() == [0]
+    assert loss.item() == pytest.approx(expected, abs=1e-9)
+
+
+def test_temperature_and_mask_restrict_the_softmax() -> None:
+    # eps = 0.5 doubles the logits; the masked last candidate (a huge logit) must not count:
+    # L = -log softmax([2, 4, 0])_0 + 0 (a single positive: q^Y = q^Y_0 = 1, KL = -log q^θ_0 * 1)
+    z = torch.tensor([[1.0, 2.0, 0.0, 50.0]], dtype=torch.float64)
+    y = torch.tensor([[0.9, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    mask = torch.tensor([[True, True, True, False]])
+    loss, teacher = losses.anchor_score_loss(z, y, mask, eps=0.5, lambda_kl=0.1)
+    nll = math.log(math.e ** 2 + math.e ** 4 + 1) - 2
+    assert teacher.tolist() == [0]
+    assert loss.item() == pytest.approx(nll * 1.1, abs=1e-9)
+
+
+def test_samples_without_a_positive_carry_no_loss_and_leave_the_mean() -> None:
+    z = torch.tensor([[1.0, 2.0, 0.0], [3.0, -1.0, 0.5]], requires_grad=True)
+    y = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.7, 0.0]])
+    loss, teacher = losses.anchor_score_loss(z, y, torch.ones(2, 3, dtype=torch.bool))
+    assert teacher.tolist() == [-1, 1]
+    assert loss[0].item() == 0.0 and loss[1].item() > 0.0
+    mean = losses.mean_over_valid(loss, teacher >= 0)
+    assert mean.item() == pytest.approx(loss[1].item())
+    mean.backward()
+    assert torch.all(z.grad[0] == 0) and torch.any(z.grad[1] != 0)
+    assert losses.mean_over_valid(loss[:1], teacher[:1] >= 0).item() == 0.0
+
+
+def test_a_fully_masked_row_stays_finite() -> None:
+    z = torch.zeros(1, 3, requires_grad=True)
+    loss, teacher = losses.anchor_score_loss(z, torch.ones(1, 3), torch.zeros(1, 3, dtype=torch.bool))
+    losses.mean_over_valid(loss, teacher >= 0).backward()
+    assert teacher.tolist() == [-1] and torch.isfinite(z.grad).all()
+
+
+def test_candidate_subsets_hold_every_target_and_the_teacher_and_are_deterministic() -> None:
+    ids = torch.tensor([[5, 17, 3, -1], [40, -1, -1, -1], [-1, -1, -1, -1]])
+    scores = torch.tensor([[0.2, 0.9, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    a = losses.candidate_subset(ids, 64, 8, torch.Generator().manual_seed(3), scores)
+    b = losses.candidate_subset(ids, 64, 8, torch.Generator().manual_seed(3), scores)
+    c = losses.candidate_subset(ids, 64, 8, torch.Generator().manual_seed(4), scores)
+    assert a.shape == (3, 8) and torch.equal(a, b) and not torch.equal(a, c)
+    assert a[0, 0].item() == 17 and a[1, 0].item() == 40  # the teacher first
+    assert {5, 17, 3} <= set(a[0].tolist()) and 40 in a[1].tolist()
+    for row in a:
+        assert len(set(row.tolist())) == 8 and row.min() >= 0 and row.max() < 64
+    y = losses.dense_candidate_targets(a, ids, scores, 64)
+    assert y[0].sum().item() == pytest.approx(1.1) and y[2].sum().item() == 0.0
+    assert y[0, 0].item() == pytest.approx(0.9)
+
+
+def test_a_small_budget_keeps_positives_before_supervised_zeros() -> None:
+    ids = torch.tensor([[1, 2, 3, 4, 5, 6]])
+    scores = torch.tensor([[0.0, 0.0, 0.3, 0.0, 0.8, 0.1]])
+    for seed in range(5):
+        cand = losses.candidate_subset(ids, 10, 3, torch.Generator().manual_seed(seed), scores)
+        assert cand[0, 0].item() == 5 and set(cand[0].tolist()) == {5, 3, 6}
+    # fewer anchors than the budget: every anchor once
+    cand = losses.candidate_subset(ids, 6 + 1, 256, torch.Generator().manual_seed(0), scores)
+    assert sorted(cand[0].tolist()) == list(range(7))

@@ -1,0 +1,141 @@
+"""The flows end to end on tiny inputs: config, shards, every artifact registered, the CLI."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from r2lpl.pipeline import cli, flows
+from r2lpl.pipeline import config as config_lib
+from r2lpl.storage import catalog as catalog_lib
+from r2lpl.tasks import evaluate as evaluate_tasks
+
+from conftest import tiny_overrides
+
+
+def files_under(root: pathlib.Path, run: str) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted((root / run).rglob("*")) if p.is_file()}
+
+
+def stage_counts(root: pathlib.Path, stage: str = "evaluate-shard") -> dict[str, int]:
+    t = catalog_lib.Catalog(root).query(
+        f"SELECT status, count(*) AS n FROM stage_runs WHERE stage = '{stage}' GROUP BY status")
+    return dict(zip(t.column("status").to_pylist(), t.column("n").to_pylist()))
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_presets_resolve_and_overrides_win(tmp_path) -> None:
+    for name in config_lib.PRESETS:
+        assert config_lib.load_config(preset=name).preset == name
+    f = tmp_path / "run.yaml"
+    f.write_text("preset: tiny\nevaluate:\n  shards: 5\n")
+    cfg = config_lib.load_config(f, overrides=["evaluate.planners=[pdm]"])
+    assert (cfg.preset, cfg.evaluate.shards, cfg.evaluate.planners) == ("tiny", 5, ["pdm"])
+    j = tmp_path / "run.json"
+    j.write_text(json.dumps({"runner": {"task_runner": "dask", "dask_address": "tcp://127.0.0.1:8786"}}))
+    assert config_lib.load_config(j).runner.dask_address == "tcp://127.0.0.1:8786"
+
+
+@pytest.mark.parametrize("text, field", [("evaluate:\n  shards: 0\n", "evaluate.shards"),
+                                         ("evaluate:\n  shardz: 2\n", "evaluate.shardz"),
+                                         ("runner:\n  task_runner: gpu\n", "runner.task_runner"),
+                                         ("preset: huge\n", "preset")])
+def test_a_bad_config_is_one_line_naming_file_and_field(tmp_path, text, field) -> None:
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    with pytest.raises(config_lib.ConfigError) as e:
+        config_lib.load_config(f)
+    msg = str(e.value)
+    assert "\n" not in msg and str(f) in msg and repr(field) in msg
+
+
+def test_shards_are_cut_by_map_then_id_whatever_the_input_order() -> None:
+    index = [("m2", "a"), ("m1", "z"), ("m1", "b"), ("m2", "c"), ("m1", "k")]
+    shards = evaluate_tasks.plan_shards(index, 2)
+    assert [s.scenario_ids for s in shards] == [("b", "k", "z"), ("a", "c")]
+    assert [s.sha256 for s in evaluate_tasks.plan_shards(index[::-1], 2)] == [s.sha256 for s in shards]
+    assert len(evaluate_tasks.plan_shards(index, 9)) == 5  # never an empty shard
+
+
+# ----------------------------------------------------------------------------- flows
+
+
+def test_evaluate_registers_every_artifact_and_a_rerun_reuses_them(prefect_api, tiny_set_dir, tmp_path) -> None:
+    root = tmp_path / "store"
+    out = flows.evaluate(run="r1", store=str(root), preset="tiny", overrides=tiny_overrides(tiny_set_dir))
+    assert out["status"] == "completed" and set(out["summary"]) == {"log-replay/NR", "idm/NR"}
+    cat = catalog_lib.Catalog(root)
+    registered = set(cat.query("SELECT path FROM artifacts WHERE run = 'r1'").column("path").to_pylist())
+    on_disk = {p for p in files_under(root, "r1")}
+    assert registered == on_disk  # every file registered, nothing registered that is not there
+    assert len([p for p in on_disk if "/evaluate-shard/" in p]) == 6  # 2 planners x 3 shards
+    metrics = cat.query("SELECT planner_shard, count(*) AS n FROM (SELECT shard AS planner_shard FROM metrics) "
+                        "GROUP BY ALL ORDER BY ALL")
+    assert metrics.column("planner_shard").to_pylist() == ["tiny.NR.idm", "tiny.NR.log-replay"]
+    assert metrics.column("n").to_pylist() == [6, 6]
+    scores = cat.query("SELECT planner, protocol, num_scenarios FROM scores ORDER BY planner")
+    assert scores.to_pylist() == [{"planner": "idm", "protocol": "NR", "num_scenarios": 6},
+                                  {"planner": "log-replay", "protocol": "NR", "num_scenarios": 6}]
+    stored = json.loads(cat.query("SELECT config FROM runs WHERE run = 'r1'").column("config")[0].as_py())
+    assert stored["evaluate"]["shards"] == 3 and stored["scenarios"]["path"] == str(tiny_set_dir)
+    before = files_under(root, "r1")
+
+    again = flows.evaluate(run="r1", store=str(root), preset="tiny", overrides=tiny_overrides(tiny_set_dir))
+    assert again["status"] == "cached"
+    assert stage_counts(root) == {"completed": 6, "cached": 6}
+    assert files_under(root, "r1") == before
+
+
+@pytest.mark.slow
+def test_process_task_runner_gives_the_same_bytes_as_threads(prefect_api, tiny_set_dir, tmp_path) -> None:
+    over = tiny_overrides(tiny_set_dir, "evaluate.planners=[idm]", "evaluate.agents=[log, idm]")
+    flows.evaluate(run="p", store=str(tmp_path / "threads"), preset="tiny", overrides=over)
+    flows.evaluate(run="p", store=str(tmp_path / "procs"), preset="tiny",
+                   overrides=over + ["runner.task_runner=processes", "runner.workers=2"])
+    a, b = files_under(tmp_path / "threads", "p"), files_under(tmp_path / "procs", "p")
+    assert a == b and any("metrics-tiny.R.idm" in k for k in a)
+
+
+@pytest.mark.slow
+def test_scenarios_flow_generates_a_seeded_split_into_the_store(prefect_api, tmp_path) -> None:
+    over = ["scenarios.scenario_types=[following_lane_with_lead]", "scenarios.num=1"]
+    ref = flows.scenarios(run="s", store=str(tmp_path / "a"), preset="tiny", overrides=over)
+    assert ref["num_scenarios"] == 1 and ref["folder"] == "s/round=0/scenarios/synth-random"
+    rows = catalog_lib.Catalog(tmp_path / "a").query(
+        "SELECT name FROM artifacts WHERE stage = 'scenarios' ORDER BY name").column("name").to_pylist()
+    assert rows == ["lanes", "map_areas", "scenarios", "tracks", "traffic_lights"]
+    flows.scenarios(run="s", store=str(tmp_path / "b"), preset="tiny", overrides=over)
+    assert files_under(tmp_path / "a", "s") == files_under(tmp_path / "b", "s")
+
+
+@pytest.mark.slow
+def test_pretrain_flow_writes_and_registers_a_checkpoint(prefect_api, tiny_set_dir, tmp_path) -> None:
+    pytest.importorskip("r2lpl.model.train")
+    root = tmp_path / "store"
+    # the tiny preset's training set: one generated scenario (hand-built ones have too few distinct futures)
+    out = flows.pretrain(run="pt", store=str(root), preset="tiny", overrides=["pretrain.train={max_steps: 2}"])
+    assert out["checkpoint"]["rel_path"] == "pt/round=0/train/checkpoint.pt"
+    assert (root / out["checkpoint"]["rel_path"]).is_file()
+    stages = catalog_lib.Catalog(root).query(
+        "SELECT DISTINCT stage FROM artifacts WHERE run = 'pt' ORDER BY stage").column("stage").to_pylist()
+    assert stages == ["anchors", "samples", "scenarios", "train"]
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def test_cli_flow_evaluate_and_a_bad_override(prefect_api, tiny_set_dir, tmp_path) -> None:
+    args = ["flow", "evaluate", "--store", str(tmp_path / "s"), "--preset", "tiny", "--run", "cli"]
+    for o in tiny_overrides(tiny_set_dir, "evaluate.planners=[log-replay]"):
+        args += ["--set", o]
+    res = CliRunner().invoke(cli.app, args)
+    assert res.exit_code == 0, res.output
+    assert pq.read_table(tmp_path / "s" / "cli/round=0/evaluate/metrics-tiny.NR.log-replay.parquet").num_rows == 6
+    bad = CliRunner().invoke(cli.app, ["flow", "evaluate", "--store", str(tmp_path / "s"), "--set", "evaluate.shards=-1"])
+    assert bad.exit_code == 2 and "evaluate.shards" in bad.output and "Traceback" not in bad.output

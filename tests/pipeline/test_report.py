@@ -1,0 +1,172 @@
+"""The report page: built from catalog SQL over a store of schema-conformant FAKE rows (a test
+fixture, not pipeline output), checked as HTML, and opened in a real headless browser when one
+is installed (every <img> must decode)."""
+
+from __future__ import annotations
+
+import base64
+import re
+import shutil
+import subprocess
+
+import pyarrow as pa
+import pytest
+from typer.testing import CliRunner
+
+from r2lpl.pipeline import cli, report
+from r2lpl.storage import catalog as catalog_lib
+from r2lpl.storage import schemas
+from r2lpl.storage import store as store_lib
+from r2lpl.tasks import evaluate as evaluate_tasks
+
+SPLIT = "synth-hard"
+REASONS = ("failure", "risk", "conflict")
+BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+
+
+def fake_table(table: str, n: int, **columns) -> pa.Table:
+    """``n`` rows of ``table``: the given columns, every other column a neutral value of its type."""
+    schema = schemas.SCHEMAS[table]
+    data = {}
+    for f in schema:
+        if f.name in columns:
+            v = columns[f.name]
+            data[f.name] = v if isinstance(v, list) else [v] * n
+        elif pa.types.is_list(f.type):
+            data[f.name] = [[]] * n
+        elif pa.types.is_string(f.type):
+            data[f.name] = ["x"] * n
+        elif pa.types.is_boolean(f.type):
+            data[f.name] = [False] * n
+        else:
+            data[f.name] = [1] * n if pa.types.is_integer(f.type) else [1.0] * n
+    return schemas.conform(table, pa.table({k: pa.array(v) for k, v in data.items()}))
+
+
+def write(st, cat, run, round_, stage, table, data, shard=None) -> None:
+    rel = st.artifact_path(run, round_, stage, table, shard=shard)
+    cat.register_artifact(run, round_, stage, shard, table, st.write_parquet(rel, data), "parquet", "fake", "test")
+
+
+def fake_run(root, run: str, variant: str, gain: float, rounds: int = 3) -> None:
+    """A run of ``rounds`` rounds: scores rising by ``gain``, targets, memory, mined frames, backward transfer."""
+    st, cat = store_lib.Store(root), catalog_lib.Catalog(root)
+    cat.register_run(run, {"preset": "demo", "scenarios": {"split": SPLIT, "seed": 0},
+                           "rocl": {"variant": variant, "expert_planner": "log-replay"}})
+    for r in range(rounds + 1):
+        planner = f"checkpoint:/store/{run}/round={r}/train/checkpoint.pt"
+        rows = []
+        for protocol in ("NR", "R"):
+            score = 50.0 + gain * r - (3.0 if protocol == "R" else 0.0)
+            rows.append({"split": SPLIT, "protocol": protocol, "planner": planner, "num_scenarios": 14,
+                         "score": score, **{f"mean_{m}": score / 100 for m in schemas.METRIC_NAMES}})
+            if r == 0:
+                rows.append({"split": SPLIT, "protocol": protocol, "planner": "log-replay", "num_scenarios": 14,
+                             "score": 90.0, **{f"mean_{m}": 0.9 for m in schemas.METRIC_NAMES}})
+            tag = evaluate_tasks.EvalCase(planner=planner, controller="lqr", agents="log" if protocol == "NR" else "idm",
+                                          batch_size=1).tag
+            write(st, cat, run, r, "evaluate", "metrics",
+                  fake_table("metrics", 4, scenario_id=[f"s{i}" for i in range(4)], scenario_type="stop",
+                             score=[0.1 * i + 0.05 * r for i in range(4)]), shard=f"{SPLIT}.{tag}")
+        write(st, cat, run, r, "evaluate", "scores", schemas.conform("scores", pa.Table.from_pylist(rows)), shard=SPLIT)
+        if r == 0:
+            continue
+        n = 6 + r
+        write(st, cat, run, r, "mine", "mined_frames",
+              fake_table("mined_frames", n, scenario_id=[f"s{i % 4}" for i in range(n)],
+                         primary_reason=[REASONS[i % 3] for i in range(n)]))
+        write(st, cat, run, r, "retrieve", "targets",
+              fake_table("targets", n, primary_reason=[REASONS[i % 3] for i in range(n)],
+                         discarded=[i == 0 for i in range(n)], state_class="near"), shard="000")
+        m = 5 * r
+        write(st, cat, run, r, "memory", "memory",
+              fake_table("memory", m, primary_reason=[REASONS[i % 3] for i in range(m)],
+                         source_round=[1 + i % r for i in range(m)]))
+        bt = [{"split": SPLIT, "protocol": "NR", "planner": planner, "source_round": s, "num_scenarios": 3,
+               "score": 60.0, "score_at_source": 62.5, "backward_transfer": -2.5} for s in range(1, r)]
+        write(st, cat, run, r, "evaluate", "backward_transfer",
+              schemas.conform("backward_transfer", pa.Table.from_pylist(bt, schema=schemas.BACKWARD_TRANSFER)),
+              shard=SPLIT)
+        cat.stage_started(run, r, "rollout", f"k{r}")
+        cat.stage_finished(run, r, "rollout", f"k{r}", "completed")
+
+
+@pytest.fixture(scope="module")
+def fake_store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fake-store")
+    fake_run(root, "cmp-r2lpl", "r2lpl", gain=8.0)
+    fake_run(root, "cmp-r2-sft", "r2-sft", gain=5.0)
+    fake_run(root, "other", "r2lpl", gain=1.0, rounds=1)
+    return root
+
+
+def test_report_is_one_self_contained_page_of_catalog_numbers(fake_store, tmp_path) -> None:
+    out = report.write_report(fake_store, "cmp-r2lpl", tmp_path / "report.html")
+    page = out.read_text()
+    assert "<script" not in page and not re.search(r'(src|href)="(?!data:)', page)  # nothing to fetch
+    images = re.findall(r'<img src="data:image/png;base64,([^"]+)"', page)
+    assert len(images) == 2  # round curve, data evolution
+    assert all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in images)
+    # Table II: round 3 of NR = 50 + 3 x 8, delta 24; the metric columns in percent
+    assert "<td>74.00</td><td>24.00</td>" in page
+    # backward transfer rows of rounds 2 and 3; variants: both runs of the prefix, not "other"
+    assert page.count("<td>-2.50</td>") == 3
+    assert "cmp-r2-sft" in page and "r2-sft" in page and ">other<" not in page
+    assert "Pictures missing" in page or "<figure>" in page
+
+
+def test_variants_come_from_compare_or_the_prefix(fake_store) -> None:
+    cat = catalog_lib.Catalog(fake_store)
+    assert report.compare_runs(cat, "cmp-r2lpl", None) == ["cmp-r2lpl", "cmp-r2-sft"]
+    assert report.compare_runs(cat, "cmp-r2lpl", ["other"]) == ["cmp-r2lpl", "other"]
+    rows, rounds = report.variants_rows(report.variant_scores(cat, ["cmp-r2lpl", "cmp-r2-sft"], SPLIT), ["cmp-r2lpl", "cmp-r2-sft"])
+    assert rounds == [0, 1, 2, 3] and [r["last"] for r in rows] == [74.0, 65.0]
+
+
+def test_cli_report_and_an_unknown_run(fake_store, tmp_path) -> None:
+    res = CliRunner().invoke(cli.app, ["report", "--run", "cmp-r2lpl", "--store", str(fake_store),
+                                       "--out", str(tmp_path / "r.html"), "--compare", "other"])
+    assert res.exit_code == 0, res.output
+    assert "other" in (tmp_path / "r.html").read_text()
+    bad = CliRunner().invoke(cli.app, ["report", "--run", "nope", "--store", str(fake_store), "--out", str(tmp_path / "x.html")])
+    assert bad.exit_code == 2 and "nope" in bad.output and "Traceback" not in bad.output
+
+
+_CHECK_IMAGES = """<script>
+window.addEventListener("load", () => {
+  const imgs = [...document.images];
+  document.body.setAttribute("data-images", imgs.length);
+  document.body.setAttribute("data-decoded", imgs.filter(i => i.complete && i.naturalWidth > 0).length);
+});
+</script>"""
+
+
+def browser() -> str | None:
+    return next((shutil.which(b) for b in BROWSERS if shutil.which(b)), None)
+
+
+def images_in_browser(page: str, tmp_path) -> tuple[int, int]:
+    """(images, decoded images) of an HTML page opened by the headless browser."""
+    probe = tmp_path / "probe.html"  # the page plus a probe script (the report itself has none)
+    probe.write_text(page.replace("</body>", _CHECK_IMAGES + "</body>"))
+    res = subprocess.run([browser(), "--headless", "--no-sandbox", "--disable-gpu", "--disable-extensions",
+                          "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000",
+                          "--dump-dom", probe.as_uri()], capture_output=True, text=True, timeout=90)
+    assert res.returncode == 0, res.stderr[-2000:]
+    found = re.search(r'data-images="(\d+)" data-decoded="(\d+)"', res.stdout)
+    assert found, res.stdout[:500]
+    return int(found.group(1)), int(found.group(2))
+
+
+needs_browser = pytest.mark.skipif(browser() is None, reason="no headless browser on PATH (apt-get install chromium)")
+
+
+@needs_browser
+def test_every_image_decodes_in_a_headless_browser(fake_store, tmp_path) -> None:
+    page = report.build_report(fake_store, "cmp-r2lpl")
+    assert images_in_browser(page, tmp_path) == (2, 2)
+    shot = tmp_path / "page.png"
+    subprocess.run([browser(), "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile2'}",
+                    "--window-size=1200,2400", f"--screenshot={shot}", (tmp_path / "probe.html").as_uri()],
+                   capture_output=True, timeout=90, check=True)
+    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1,0 +1,134 @@
+"""ROCL rounds end to end on tiny inputs through the `rocl` flow (the session's Prefect test server):
+every stage's artifacts in the catalog, round 2 built on round 1's outputs, resume, variants."""
+
+from __future__ import annotations
+
+import pytest
+
+from r2lpl.pipeline import config as config_lib
+from r2lpl.pipeline import flows, report
+from r2lpl.storage import catalog as catalog_lib
+
+import test_report
+
+RUN = "rocl"
+SET = "synth-random"  # the tiny preset's rounds' set
+ROUND_STAGES = ("rollout", "mine", "retrieve", "train", "memory", "evaluate")
+
+
+def overrides(*more: str) -> list[str]:
+    """The tiny preset as it is (two generated scenarios for the rounds, one for pretraining; NR
+    only), two shards, threads. (On the hand-built straight-road set no mined state has a
+    recoverable target, and a round with nothing to learn fails its train stage.)"""
+    return ["rollout.shards=2", "evaluate.shards=2", "runner.task_runner=threads", "runner.workers=2", *more]
+
+
+def count(cat: catalog_lib.Catalog, sql: str) -> int:
+    return cat.query(sql).column(0)[0].as_py()
+
+
+@pytest.fixture(scope="module")
+def two_rounds(prefect_api, tmp_path_factory):
+    root = tmp_path_factory.mktemp("rocl-store")
+    out = flows.rocl_loop(run=RUN, store=str(root), preset="tiny", rounds=2, overrides=overrides())
+    return root, out
+
+
+def test_two_tiny_rounds_fill_every_view_and_round_2_builds_on_round_1(two_rounds) -> None:
+    from r2lpl.model import checkpoint as checkpoint_lib
+
+    root, out = two_rounds
+    assert set(out["rounds"]) == {"1", "2"}
+    for r in ("1", "2"):
+        assert {out["rounds"][r]["statuses"][s] for s in ROUND_STAGES} == {"completed"}, out["rounds"][r]["statuses"]
+        assert set(out["rounds"][r]["scores"]) == {f"{SET}/NR"}
+    cat = catalog_lib.Catalog(root)
+    for view in ("rollout_steps", "rollout_events", "mined_frames", "targets", "memory", "sample_losses"):
+        rounds = cat.query(f"SELECT DISTINCT round FROM {view} WHERE run = '{RUN}' ORDER BY round")
+        assert rounds.column("round").to_pylist() == [1, 2], view
+    scores = cat.query(f"SELECT round, planner LIKE 'checkpoint:%' AS policy, num_scenarios FROM scores "
+                       f"WHERE run = '{RUN}' ORDER BY round, policy").to_pylist()
+    assert [(s["round"], s["policy"]) for s in scores] == [(0, False), (0, True), (1, True), (2, True)]
+    assert {s["num_scenarios"] for s in scores} == {2}
+    assert count(cat, f"SELECT count(*) FROM metrics WHERE run = '{RUN}' AND round = 2") == 2
+    # round r trains from round r-1's checkpoint (round 1 from the pretrained base)
+    for r in (1, 2):
+        _, _, meta = checkpoint_lib.load_checkpoint(root / RUN / f"round={r}" / "train" / "checkpoint.pt")
+        assert meta["parent"] == f"{RUN}/round={r - 1}/train/checkpoint.pt"
+    # M_2 = selection from M_1 and D_2: samples of both rounds (the tiny capacity holds them all)
+    src = cat.query(f"SELECT DISTINCT source_round FROM memory WHERE run = '{RUN}' AND round = 2 ORDER BY 1")
+    assert src.column(0).to_pylist() == [1, 2]
+    # backward transfer: round 2's policy on the scenarios round 1 mined
+    bt = cat.query(f"SELECT round, source_round, num_scenarios, score, score_at_source FROM backward_transfer "
+                   f"WHERE run = '{RUN}' ORDER BY round").to_pylist()
+    mined_1 = count(cat, f"SELECT count(DISTINCT scenario_id) FROM mined_frames WHERE run = '{RUN}' AND round = 1")
+    assert [(b["round"], b["source_round"], b["num_scenarios"]) for b in bt] == [(2, 1, mined_1)]
+    assert bt[0]["score_at_source"] is not None
+
+
+def test_a_rerun_round_reuses_every_stage_and_a_lost_file_is_recomputed(two_rounds) -> None:
+    root, _ = two_rounds
+    cat = catalog_lib.Catalog(root)
+    cached = count(cat, f"SELECT count(*) FROM stage_runs WHERE run = '{RUN}' AND round = 2 AND status = 'cached'")
+    again = flows.rocl_round(run=RUN, store=str(root), preset="tiny", round=2, overrides=overrides())
+    assert set(again["statuses"].values()) == {"cached"}
+    computed = count(cat, f"SELECT count(*) FROM stage_runs WHERE run = '{RUN}' AND round = 2 AND status = 'completed'")
+    assert count(cat, f"SELECT count(*) FROM stage_runs WHERE run = '{RUN}' AND round = 2 "
+                      f"AND status = 'cached'") == cached + computed  # one reuse per computed stage or shard
+
+    memory_file = root / RUN / "round=2" / "memory" / "memory.parquet"
+    before = memory_file.read_bytes()
+    memory_file.unlink()
+    resumed = flows.rocl_round(run=RUN, store=str(root), preset="tiny", round=2, overrides=overrides())
+    assert resumed["statuses"]["memory"] == "completed"
+    assert {v for k, v in resumed["statuses"].items() if k != "memory"} == {"cached"}
+    assert memory_file.read_bytes() == before  # the same inputs give the same bytes
+
+
+def test_cli_rocl_round_and_report(two_rounds, tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from r2lpl.pipeline import cli
+
+    root, _ = two_rounds
+    args = ["flow", "rocl", "--store", str(root), "--preset", "tiny", "--run", RUN, "--round", "1"]
+    res = CliRunner().invoke(cli.app, args + [a for o in overrides() for a in ("--set", o)])
+    assert res.exit_code == 0, res.output
+    assert '"train": "cached"' in res.output
+    res = CliRunner().invoke(cli.app, ["report", "--run", RUN, "--store", str(root), "--out", str(tmp_path / "r.html")])
+    assert res.exit_code == 0 and (tmp_path / "r.html").stat().st_size > 10_000, res.output
+
+
+def test_report_of_real_rounds(two_rounds, tmp_path) -> None:
+    root, _ = two_rounds
+    page = report.write_report(root, RUN, tmp_path / "report.html").read_text()
+    images = page.count('<img src="data:image/png;base64,')
+    figures = page.count("<figure>")
+    assert images == 2 + figures and (figures > 0 or "was ever mined" in page)  # Fig. 5/6 when drawable
+    assert f"{SET} · NR" in page and "<td>2</td>" in page
+    if test_report.browser() is not None:
+        assert test_report.images_in_browser(page, tmp_path) == (images, images)
+
+
+def test_round_2_before_round_1_is_one_clear_error(prefect_api, tiny_set_dir, tmp_path) -> None:
+    with pytest.raises(RuntimeError, match=r"round 1 has no trained checkpoint.*run round 1 first"):
+        flows.rocl_round(run="early", store=str(tmp_path), preset="tiny", round=2, overrides=overrides())
+
+
+@pytest.mark.parametrize("variant, lpl, mode", [
+    ("r2lpl", (True, True, True, False), "r2"),
+    ("r2lpl-no-expert", (True, True, False, False), "r2"),
+    ("r2-sft", (False, False, False, False), "r2"),
+    ("road-sft", (False, False, False, False), "road"),
+    ("expert-sft", (True, True, True, True), "r2"),
+])
+def test_variants_are_configs_of_the_same_flow(variant, lpl, mode) -> None:
+    cfg = config_lib.load_config(preset="tiny", overrides=[f"rocl.variant={variant}"])
+    assert (cfg.lpl.use_memory, cfg.lpl.use_der, cfg.lpl.use_expert_mix, cfg.lpl.expert_only) == lpl
+    assert cfg.retrieve.mode == mode and cfg.rocl.variant == variant
+    assert cfg.rocl.rounds == (1 if variant == "expert-sft" else 2)
+    # a file or an override still wins over the variant
+    assert config_lib.load_config(preset="tiny", overrides=[f"rocl.variant={variant}", "lpl.use_der=true",
+                                                            "rocl.rounds=3"]).lpl.use_der
+    with pytest.raises(config_lib.ConfigError, match="rocl.variant"):
+        config_lib.load_config(preset="tiny", overrides=["rocl.variant=r3"])

@@ -1,0 +1,190 @@
+"""Catalog: tables, views over the Parquet files, moved stores, concurrent processes."""
+
+from __future__ import annotations
+
+import multiprocessing
+import shutil
+import subprocess
+import sys
+import time
+
+import pyarrow as pa
+import pytest
+
+from r2lpl.storage import catalog as catalog_lib, schemas, store as store_lib
+
+
+def _mined(n: int, step0: int = 0) -> pa.Table:
+    return schemas.conform("mined_frames", pa.table({
+        "scenario_id": [f"s{i}" for i in range(n)], "scenario_type": ["merge"] * n,
+        "step": list(range(step0, step0 + n)), "reasons": [["risk"]] * n, "primary_reason": ["risk"] * n,
+        "min_ttc_s": [0.7] * n, "failure_step": [None] * n, "steps_to_failure": [None] * n,
+        "ego_x_m": [1.0] * n, "ego_y_m": [2.0] * n, "ego_heading_rad": [0.0] * n, "ego_speed_mps": [5.0] * n}))
+
+
+def _put(store, cat, round_: int, n: int, shard=None, run: str = "demo", key: str = "k") -> store_lib.ArtifactFile:
+    rel = store.artifact_path(run, round_, "mine", "mined_frames", shard)
+    f = store.write_parquet(rel, _mined(n))
+    cat.register_artifact(run, round_, "mine", shard, "mined_frames", f, "parquet", key, "v0")
+    return f
+
+
+def test_tables_have_the_designed_columns(tmp_path) -> None:
+    cat = catalog_lib.Catalog(tmp_path)
+    cat.init()
+    cols = lambda t: cat.query(f"SELECT column_name FROM duckdb_columns() WHERE table_name = '{t}' "  # noqa: E731
+                               "AND database_name = 'catalog' ORDER BY column_index").column(0).to_pylist()
+    assert cols("runs") == ["run", "config", "created", "updated"]
+    assert cols("artifacts") == ["id", "run", "round", "stage", "shard", "name", "path", "format", "sha256",
+                                 "num_rows", "num_bytes", "key", "code_version", "created"]
+    assert cols("stage_runs") == ["id", "run", "round", "stage", "shard", "key", "status", "started", "ended",
+                                  "error", "flow_run_id"]
+
+
+def test_views_with_no_files_are_empty_with_the_schemas_columns(tmp_path) -> None:
+    cat = catalog_lib.Catalog(tmp_path)
+    cat.init()
+    for table in catalog_lib.VIEWS:
+        out = cat.query(f"SELECT * FROM {table}")
+        assert out.num_rows == 0
+        assert out.schema.names == schemas.view_schema(table).names, table
+        assert out.schema.types == schemas.view_schema(table).types, table
+
+
+def test_register_run_and_artifacts_and_the_latest_row_per_path_wins(tmp_path) -> None:
+    store, cat = store_lib.Store(tmp_path), catalog_lib.Catalog(tmp_path)
+    cat.register_run("demo", {"preset": "tiny", "rounds": 2})
+    cat.register_run("demo", {"preset": "tiny", "rounds": 3})
+    runs = cat.query("SELECT run, config->>'rounds' AS rounds FROM runs").to_pylist()
+    assert runs == [{"run": "demo", "rounds": "3"}]
+    f0 = _put(store, cat, 1, 2, shard=0)
+    _put(store, cat, 1, 3, shard=1)
+    f0b = _put(store, cat, 1, 4, shard=0)  # recomputed shard 0
+    rows = cat.find_artifacts("k")
+    assert [(r.path, r.num_rows) for r in rows] == [(f0.rel_path, 4), (store.artifact_path(
+        "demo", 1, "mine", "mined_frames", 1), 3)]
+    assert rows[0].file == f0b and f0b.sha256 != f0.sha256
+    assert cat.query("SELECT count(*) AS n FROM artifacts").column("n").to_pylist() == [3]  # append-only
+
+
+def test_a_new_rounds_file_shows_up_in_the_view_without_registration(tmp_path) -> None:
+    store, cat = store_lib.Store(tmp_path), catalog_lib.Catalog(tmp_path)
+    _put(store, cat, 0, 2, shard=0)
+    q = "SELECT run, round, shard, count(*) AS n FROM mined_frames GROUP BY ALL ORDER BY round, shard"
+    assert cat.query(q).to_pylist() == [{"run": "demo", "round": 0, "shard": "0", "n": 2}]
+    store.write_parquet(store.artifact_path("demo", 1, "mine", "mined_frames"), _mined(5))  # not registered
+    assert cat.query(q).to_pylist()[-1] == {"run": "demo", "round": 1, "shard": None, "n": 5}
+    with cat.connect() as con:  # inside one session too: every query re-expands the glob
+        before = con.execute("SELECT count(*) FROM mined_frames").fetchone()[0]
+        store.write_parquet(store.artifact_path("demo", 2, "mine", "mined_frames", 0), _mined(1))
+        assert con.execute("SELECT count(*) FROM mined_frames").fetchone()[0] == before + 1
+    # Other names in the stage folder never join the view.
+    store.write_parquet("demo/round=1/mine/mined_frames_stats.parquet", pa.table({"x": [1]}))
+    assert "x" not in cat.query("SELECT * FROM mined_frames").column_names
+
+
+def test_a_moved_store_still_answers_the_views_and_resolves_paths(tmp_path) -> None:
+    store, cat = store_lib.Store(tmp_path / "a"), catalog_lib.Catalog(tmp_path / "a")
+    f = _put(store, cat, 1, 3, shard=0)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    shutil.rmtree(tmp_path / "a")
+    moved, moved_store = catalog_lib.Catalog(tmp_path / "b"), store_lib.Store(tmp_path / "b")
+    out = moved.query("SELECT m.path, count(*) AS n, any_value(a.sha256) AS sha FROM mined_frames m "
+                      "JOIN artifacts a USING (path) GROUP BY ALL").to_pylist()
+    assert out == [{"path": f.rel_path, "n": 3, "sha": f.sha256}]
+    assert moved_store.sha256(moved.find_artifacts("k")[0].path) == f.sha256
+
+
+def test_stage_runs_record_status_times_error_and_flow_run(tmp_path) -> None:
+    cat = catalog_lib.Catalog(tmp_path)
+    a = cat.stage_started("demo", 1, "rollout", "k1", flow_run_id="fr-1", shard=3)
+    cat.stage_finished("demo", 1, "rollout", "k1", "failed", error="boom\nTraceback ...")
+    b = cat.stage_started("demo", 1, "rollout", "k1", flow_run_id="fr-2", shard=3)
+    cat.stage_finished("demo", 1, "rollout", "k1", "completed")
+    c = cat.stage_finished("demo", 2, "rollout", "k1", "cached", flow_run_id="fr-3")
+    rows = cat.query("SELECT id, shard, status, error, flow_run_id, ended >= started AS ordered "
+                     "FROM stage_runs ORDER BY id").to_pylist()
+    assert [r["id"] for r in rows] == [a, b, c]
+    assert [(r["status"], r["flow_run_id"], r["shard"]) for r in rows] == [
+        ("failed", "fr-1", "3"), ("completed", "fr-2", "3"), ("cached", "fr-3", None)]
+    assert rows[0]["error"] == "boom Traceback ..." and all(r["ordered"] for r in rows)
+    with pytest.raises(ValueError, match="status"):
+        cat.stage_finished("demo", 1, "rollout", "k1", "done")
+    with pytest.raises(ValueError, match="stage_started first"):
+        cat.stage_finished("demo", 1, "rollout", "k9", "completed")
+
+
+def test_read_only_queries_refuse_writes_and_bad_sql_is_one_line(tmp_path) -> None:
+    cat = catalog_lib.Catalog(tmp_path)
+    cat.init()
+    for sql in ("INSERT INTO runs (run, config) VALUES ('x', '{}')", "COPY artifacts TO 'x.csv'",
+                f"ATTACH '{tmp_path / 'y.duckdb'}' AS y", "SELECT 1; DELETE FROM artifacts"):
+        with pytest.raises(catalog_lib.ReadOnlyQueryError, match="read-only"):
+            cat.query(sql)
+    assert not (tmp_path / "x.csv").exists()
+    for sql in ("SELEC 1", "SELECT * FROM no_such_table", "SELECT nope FROM artifacts"):
+        with pytest.raises(catalog_lib.CatalogQueryError) as e:
+            cat.query(sql)
+        assert "\n" not in str(e.value) and str(e.value).startswith("SQL: ")
+    with pytest.raises(catalog_lib.CatalogMissingError, match="no catalog"):
+        catalog_lib.Catalog(tmp_path / "nowhere").query("SELECT 1")
+    assert not (tmp_path / "nowhere").exists()
+
+
+def _writer(root: str, n: int) -> None:
+    store, cat = store_lib.Store(root), catalog_lib.Catalog(root)
+    for i in range(n):
+        _put(store, cat, i % 3, 2, shard=i, key=f"k{i}")
+
+
+def _reader(root: str, stop, out) -> None:
+    cat = catalog_lib.Catalog(root)
+    seen, errors = [], []
+    while not stop.is_set() or not seen:
+        try:
+            seen.append(cat.query("SELECT count(*) AS n FROM artifacts").column("n")[0].as_py())
+            cat.query("SELECT round, count(*) FROM mined_frames GROUP BY round")
+        except Exception as e:  # noqa: BLE001 - the test wants to see any error at all
+            errors.append(f"{type(e).__name__}: {e}")
+    out.put((seen, errors))
+
+
+def test_two_readers_and_a_writer_in_separate_processes_see_no_lock_error(tmp_path) -> None:
+    root = str(tmp_path)
+    catalog_lib.Catalog(root).init()
+    ctx = multiprocessing.get_context("spawn")
+    out, stop, n = ctx.Queue(), ctx.Event(), 40
+    readers = [ctx.Process(target=_reader, args=(root, stop, out)) for _ in range(2)]
+    writer = ctx.Process(target=_writer, args=(root, n))
+    for p in readers:
+        p.start()
+    time.sleep(1.0)  # let the readers start querying before the writer's first registration
+    writer.start()
+    writer.join(120)
+    stop.set()
+    results = [out.get(timeout=120) for _ in readers]
+    for p in readers:
+        p.join(60)
+    assert writer.exitcode == 0
+    for seen, errors in results:
+        assert errors == []
+        assert seen == sorted(seen)  # counts only grow
+        assert len(set(seen)) > 2, seen  # the reader queried while the writer was registering
+    assert catalog_lib.Catalog(root).query("SELECT count(*) AS n FROM artifacts").column("n")[0].as_py() == n
+
+
+def test_a_lock_held_too_long_is_one_clear_error(tmp_path) -> None:
+    cat = catalog_lib.Catalog(tmp_path, lock_timeout_s=0.3)
+    cat.init()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import duckdb, sys, time; c = duckdb.connect(); "
+        f"c.execute(\"ATTACH '{cat.path}' AS x\"); print('held', flush=True); time.sleep(30)")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(catalog_lib.CatalogLockedError, match="locked by another process"):
+            cat.register_run("demo", {})
+    finally:
+        holder.kill()
+        holder.wait()
+    cat.register_run("demo", {})  # and works once the lock is gone
