@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test demo bench clean serve
+.PHONY: setup test browser demo bench clean serve
 
 setup: $(STAMP)
 
@@ -14,8 +14,20 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[test]'
 	touch $(STAMP)
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(BIN)/python -m pytest
+
+# The report test opens the page in a real headless browser. Where none is on PATH and this is
+# a Debian machine we may install on, take chromium from the distribution; otherwise that one
+# test skips and says why.
+browser:
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || \
+	  command -v google-chrome >/dev/null 2>&1 || \
+	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
+	    (apt-get install -y -qq --no-install-recommends chromium >/dev/null 2>&1 || \
+	     (apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq --no-install-recommends chromium >/dev/null 2>&1)) \
+	    && echo "installed chromium for the report's browser test"; } || \
+	  echo "no headless browser: the report's browser test will skip"
 
 # R²LPL end to end (pipeline/demo.py, preset `demo`): scenarios, base planner, 3 rounds, round table, report.
 demo: $(STAMP)
@@ -30,6 +42,9 @@ bench: $(STAMP)
 	$(BIN)/python bench/q_score.py
 	$(BIN)/python bench/generate.py
 	$(BIN)/python bench/fanout.py
+	$(BIN)/python bench/catalog.py
+	$(BIN)/python bench/planner.py
+	$(BIN)/python bench/retrieve.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -3,7 +3,8 @@
 Runs the `rocl` round flow (preset ``cpu`` unless told otherwise) on a scenario set — a FORMAT.md
 folder given with ``--scenarios``, else the preset's synthetic set — in a fresh store (or the one
 given) against a private Prefect server on 127.0.0.1. The base policy is pretrained first when the
-store has none (timed apart: ``pretrain_s``). The round's stages are read back from the catalog's
+store has none (timed apart: ``pretrain_s``), and the set is made before the clock starts; round
+1's evaluation of pi_0 and the expert is off (``rocl.evaluate_base=false``) unless ``--set`` says. The round's stages are read back from the catalog's
 ``stage_runs``: per stage the wall span (first start to last end: sharded stages overlap) and
 the busy time summed over its shards.
 
@@ -66,11 +67,13 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="section.field=value")
     args = ap.parse_args()
     store = (args.store or pathlib.Path(tempfile.mkdtemp(prefix="r2lpl-bench-round-"))).resolve()
-    over = list(args.overrides) + ([f"scenarios.path={args.scenarios.resolve()}"] if args.scenarios else [])
+    # a steady-state round: round 1's extra evaluation of pi_0 and the expert is left out
+    over = (["rocl.evaluate_base=false", *args.overrides]
+            + ([f"scenarios.path={args.scenarios.resolve()}"] if args.scenarios else []))
 
     import os
 
-    from r2lpl.pipeline import demo, serve
+    from r2lpl.pipeline import demo
 
     server, env = demo.start_server(store)
     try:
@@ -79,6 +82,7 @@ def main() -> None:
         from r2lpl.storage import catalog as catalog_lib
 
         cat = catalog_lib.Catalog(store)
+        flows.scenarios(run=args.run, store=str(store), preset=args.preset, overrides=over)  # the set: not timed
         pretrain_s = 0.0
         if args.round == 1 and flows.find_stage(str(store), args.run, 0, "train") is None:
             t0 = time.perf_counter()
@@ -95,7 +99,7 @@ def main() -> None:
             "epoch(max(ended) - min(started)) AS span_s FROM stage_runs WHERE id > $first AND status = 'completed' "
             "GROUP BY stage ORDER BY min(id)", params={"first": first_id}).to_pylist()
     finally:
-        serve.stop_pid(server.pid)
+        demo.stop_server(server)
     kib = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
     print(f"round {args.round} ({args.preset}) on {args.scenarios or 'the preset set'}: {round_s:.1f} s "
           f"(pretrain first: {pretrain_s:.1f} s); scores {out['scores']}; store {store}")

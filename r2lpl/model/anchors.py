@@ -12,10 +12,10 @@ import hashlib
 import json
 import os
 import pathlib
-import tempfile
 
 import numpy as np
 
+from r2lpl.model import io as io_lib
 from r2lpl.sim import types
 
 ANCHOR_DT_S = 0.2  # [s] between anchor poses
@@ -238,21 +238,9 @@ def build_anchor_library(futures: np.ndarray, k: int, seed: int = 0, iterations:
 # --------------------------------------------------------------------------- storage
 
 def save_library(lib: AnchorLibrary, path: str | os.PathLike) -> None:
-    """Write ``lib`` as .npz (no pickle), atomically (tmp file + rename)."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, poses=lib.poses, stop_index=np.int64(lib.stop_index),
-                     params_json=np.str_(json.dumps(lib.params, sort_keys=True)), id=np.str_(lib.id))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``lib`` as .npz (no pickle), atomically and byte-deterministically."""
+    io_lib.save_npz(path, {"poses": lib.poses, "stop_index": np.int64(lib.stop_index),
+                           "params_json": np.str_(json.dumps(lib.params, sort_keys=True)), "id": np.str_(lib.id)})
 
 
 def load_library(path: str | os.PathLike) -> AnchorLibrary:

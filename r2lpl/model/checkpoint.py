@@ -11,13 +11,13 @@ import dataclasses
 import json
 import os
 import pathlib
-import tempfile
 
 import numpy as np
 import torch
 
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import features as features_lib
+from r2lpl.model import io as io_lib
 from r2lpl.model import planner as planner_lib
 
 FORMAT = "r2lpl-anchor-planner"
@@ -47,18 +47,7 @@ def save_checkpoint(path: str | os.PathLike, model: planner_lib.AnchorPlanner,
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "meta": dict(meta),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(payload, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    io_lib.atomic_write(path, lambda fh: torch.save(payload, fh))
 
 
 def _fail(path, what: str) -> ValueError:

@@ -16,13 +16,13 @@ import dataclasses
 import multiprocessing
 import os
 import pathlib
-import tempfile
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import features as features_lib
+from r2lpl.model import io as io_lib
 from r2lpl.model import targets as targets_lib
 from r2lpl.sim import evaluation, planners, runner, types
 
@@ -103,23 +103,13 @@ class SampleSet:
             library_id=parts[0].library_id)
 
     def save(self, path: str | os.PathLike) -> pathlib.Path:
-        """Write as one .npz (no pickle), atomically (tmp file + rename)."""
+        """Write as one .npz (no pickle), atomically and byte-deterministically."""
         path = pathlib.Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {_FEATURE_PREFIX + k: v for k, v in self.features.to_numpy_dict().items()}
         arrays.update({k: np.asarray(getattr(self, k)) for k in _ARRAY_FIELDS})
         arrays["library_id"] = np.str_(self.library_id)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **arrays)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        io_lib.save_npz(path, arrays)
         return path
 
     @classmethod

@@ -133,7 +133,7 @@ def generate(
             split.value, num=num, seed=seed, workers=workers, on_progress=lambda n: progress.advance(task, n))
     fmt.write_scenario_set(scenario_set, out)
     table = Table(title=f"{split.value} · seed {seed} · {report.seconds:.0f} s")
-    table.add_column("type", overflow="fold")
+    table.add_column("type", no_wrap=True)
     for name in ("kept", "candidates", "draws", "rejected", "discarded", "redrawn"):
         table.add_column(name, justify="right", no_wrap=True, min_width=len(name))
     for t, n in report.counts.items():
@@ -141,7 +141,7 @@ def generate(
                       str(report.discarded[t]), str(report.redrawn[t]))
     table.add_row("all", str(report.total), *(str(sum(getattr(report, k).values()))
                                               for k in ("candidates", "attempts", "rejected", "discarded", "redrawn")))
-    out_console.print(table)
+    out_console.print(table, width=max(out_console.width, 110))  # type names are up to 54 characters
     console.print(f"wrote {report.total} scenarios on {len(scenario_set.maps)} maps to {out}")
 
 

@@ -54,6 +54,28 @@ def start_server(store: pathlib.Path) -> tuple[object, dict[str, str]]:
     return proc, env
 
 
+def drain_prefect() -> None:
+    """Flush Prefect's log and event workers while the server still answers: after it stops they
+    retry at interpreter exit for minutes ("Error logging to API")."""
+    if "prefect" not in sys.modules:
+        return
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+
+    for worker in (APILogWorker, EventsWorker):
+        try:
+            worker.drain_all(timeout=15)
+        except Exception:  # noqa: BLE001 — best effort: never hide the demo's own error
+            pass
+
+
+def stop_server(server) -> None:
+    from r2lpl.pipeline import serve
+
+    drain_prefect()
+    serve.stop_pid(server.pid)
+
+
 def round_table(store: pathlib.Path, run: str) -> tuple[Table, list[dict]]:
     """Table II from the catalog: per split x protocol and round, the policy's score and metrics."""
     from r2lpl.pipeline import report
@@ -118,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"query it: r2lpl sql --store {store} \"SELECT round, split, protocol, score FROM scores "
                       f"WHERE run = '{args.run}' ORDER BY ALL\"")
     finally:
-        serve.stop_pid(server.pid)
+        stop_server(server)
     return 0
 
 

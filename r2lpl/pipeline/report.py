@@ -303,7 +303,7 @@ table{border-collapse:collapse;margin:.5rem 0;font-size:.85rem}
 th,td{border:1px solid #ccc;padding:.2rem .5rem;text-align:right}th{background:#f3f3f3}
 td.l,th.l{text-align:left}img{max-width:100%}.note{color:#666;font-size:.85rem}
 .missing{border:2px dashed #d62728;padding:.6rem;color:#a00}figure{display:inline-block;margin:.5rem}
-figcaption{font-size:.8rem;color:#555}
+figcaption{font-size:.8rem;color:#555;max-width:560px}figure img{max-width:560px}
 """
 
 

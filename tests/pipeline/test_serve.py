@@ -57,8 +57,8 @@ def test_serve_runs_a_deployment_and_stops_everything(tiny_set_dir, tmp_path) ->
         assert t.column("n")[0].as_py() == 6
 
         # the same server and worker run a whole tiny ROCL round (base pretrained on the way)
-        rocl = json.dumps(["rollout.shards=1", "evaluate.shards=1", "rocl.evaluate_base=false",
-                           "pretrain.train={max_steps: 4}"])
+        rocl = json.dumps(["scenarios.scenario_types=[stopping_with_lead]", "rollout.shards=1", "evaluate.shards=1",
+                           "rocl.evaluate_base=false", "pretrain.train={max_steps: 4}"])
         res = subprocess.run([serve._prefect(), "deployment", "run", "rocl/round-tiny", "-p", "run=served-rocl",
                               "-p", "round=1", "-p", f"overrides={rocl}", "--watch", "--watch-timeout", "400"],
                              env=env, capture_output=True, text=True, timeout=450)

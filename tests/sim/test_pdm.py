@@ -212,12 +212,15 @@ def test_selection_prefers_faster_ties_and_brakes_when_nothing_is_feasible() -> 
     np.testing.assert_array_equal(brake, [False, True, False])
 
 
-def test_plan_is_eight_seconds_of_uniform_rear_axle_poses(road) -> None:
+def test_plan_is_a_pose_now_and_eight_seconds_of_uniform_rear_axle_poses(road) -> None:
     obs = _observation(road, [scenes()["empty"]], steps=1)
     plan = pdm.PDMPlanner().plan(obs)
-    assert plan.poses.shape == (1, 80, 3)
+    assert plan.poses.shape == (1, 81, 3)
+    assert plan.times_s[0] == 0.0  # the pose now, on the path (with_pose_now)
     np.testing.assert_allclose(np.diff(plan.times_s), 0.1)
     assert plan.times_s[-1] == pytest.approx(8.0)
+    without = pdm.PDMPlanner(pdm.PDMConfig(pose_now=False)).plan(obs)
+    np.testing.assert_allclose(without.poses, plan.poses[:, 1:])
     # the rear axle sits 1.461 m behind the box centre, which rides the lane centreline y = 0
     np.testing.assert_allclose(plan.poses[0, :, 1], 0.0, atol=1e-6)
 
