@@ -11,7 +11,6 @@ import statistics
 import tempfile
 import time
 
-import pyarrow as pa
 
 import _common
 
@@ -45,9 +44,7 @@ def main() -> None:
         cat = catalog_lib.Catalog(tmp)
         code = resume.code_version()
         key = resume.stage_key("rollout", {"bench": True}, [], code)
-        events = schemas.conform("rollout_events", pa.table({
-            "scenario_id": ["s0", "s1"], "scenario_type": ["t", "t"], "step": [3, 7], "event": ["risk", "failure"],
-            "kind": ["ttc", "collision"], "value": [0.8, None], "object_id": ["v1", "v2"]}))
+        events = schemas.placeholder_rows("rollout_events", 2)
         files = [store.write_parquet(store.artifact_path("bench", r, "rollout", "rollout_events", s), events)
                  for r in range(5) for s in range(args.files // 5)]
         cat.stage_started("bench", 0, "rollout", key)

@@ -257,6 +257,24 @@ def empty(table: str) -> pa.Table:
     return SCHEMAS[table].empty_table()
 
 
+def placeholder_rows(table: str, n: int) -> pa.Table:
+    """n rows of ``table`` filled from the column types (strings, counters, halves, NULL
+    otherwise): for benches and storage tests, which only need well-formed files."""
+
+    def column(field: pa.Field) -> list:
+        if pa.types.is_string(field.type):
+            return [f"{field.name}{i}" for i in range(n)]
+        if pa.types.is_integer(field.type):
+            return list(range(n))
+        if pa.types.is_floating(field.type):
+            return [0.5 * i for i in range(n)]
+        if pa.types.is_boolean(field.type):
+            return [i % 2 == 0 for i in range(n)]
+        return [None] * n
+
+    return pa.table({f.name: pa.array(column(f), f.type) for f in SCHEMAS[table]}, schema=SCHEMAS[table])
+
+
 def conform(table: str, data: pa.Table) -> pa.Table:
     """``data`` with the columns of ``table`` in schema order and cast to the schema's types.
 

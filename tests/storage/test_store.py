@@ -17,19 +17,7 @@ from r2lpl.storage import schemas, store as store_lib
 
 
 def _events(n: int = 3) -> pa.Table:
-    """A small rollout_events table: every column filled from its type (the store only sees bytes)."""
-    schema = schemas.SCHEMAS["rollout_events"]
-
-    def column(field: pa.Field) -> list:
-        if pa.types.is_string(field.type):
-            return [f"{field.name}{i}" for i in range(n)]
-        if pa.types.is_integer(field.type):
-            return list(range(n))
-        if pa.types.is_floating(field.type):
-            return [0.5 * i for i in range(n)]
-        return [None] * n
-
-    return schemas.conform("rollout_events", pa.table({f.name: column(f) for f in schema}))
+    return schemas.placeholder_rows("rollout_events", n)
 
 
 def test_artifact_path_follows_the_layout_and_refuses_bad_parts() -> None:
