@@ -141,7 +141,7 @@ def generate(
                       str(report.discarded[t]), str(report.redrawn[t]))
     table.add_row("all", str(report.total), *(str(sum(getattr(report, k).values()))
                                               for k in ("candidates", "attempts", "rejected", "discarded", "redrawn")))
-    out_console.print(table, width=max(out_console.width, 110))  # type names are up to 54 characters
+    out_console.print(table, width=max(out_console.width, 140))  # type names are up to 54 characters
     console.print(f"wrote {report.total} scenarios on {len(scenario_set.maps)} maps to {out}")
 
 
