@@ -117,8 +117,13 @@ def _finish(fig, ax, track_x: np.ndarray, track_y: np.ndarray, cx: float, cy: fl
     pad = 5.0
     ax.set_xlim(xs.min() - pad, xs.max() + pad)
     ax.set_ylim(ys.min() - pad, ys.max() + pad)
+    save_figure(fig, ax, title, out)
+
+
+def save_figure(fig, ax, title: str, out: str | os.PathLike, title_size: float = 9) -> None:
+    """Equal axes in metres, the title and legend, then write the PNG and free the figure."""
     ax.set_aspect("equal")
-    ax.set_title(title, fontsize=9)
+    ax.set_title(title, fontsize=title_size)
     ax.legend(loc="upper right", fontsize=7)
     ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]")
     fig.tight_layout()

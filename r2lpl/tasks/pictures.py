@@ -107,15 +107,10 @@ def mined_state_figure(row: dict, scenario: types.Scenario, road_map: maps_lib.R
     cx, cy = float(state[0]), float(state[1])
     ax.set_xlim(cx - radius_m, cx + radius_m)
     ax.set_ylim(cy - radius_m, cy + radius_m)
-    ax.set_aspect("equal")
     what = "discarded: " + str(row["discard_reason"]) if row["discarded"] else f"{row['num_valid']} valid"
-    ax.set_title(f"{row['scenario_id']} ({row['scenario_type']}) · step {step} · {'+'.join(row['reasons'])} · "
-                 f"{row['state_class']} · {row['num_candidates']} candidates, {what}", fontsize=8)
-    ax.legend(loc="upper right", fontsize=7)
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]")
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
+    render.save_figure(fig, ax, f"{row['scenario_id']} ({row['scenario_type']}) · step {step} · "
+                       f"{'+'.join(row['reasons'])} · {row['state_class']} · {row['num_candidates']} candidates, "
+                       f"{what}", out, title_size=8)
     return out
 
 
@@ -158,14 +153,8 @@ def rollout_strip_figure(steps: pa.Table, targets: pa.Table, scenario: types.Sce
     p = np.asarray(pts)
     ax.set_xlim(p[:, 0].min() - radius_m, p[:, 0].max() + radius_m)
     ax.set_ylim(p[:, 1].min() - radius_m, p[:, 1].max() + radius_m)
-    ax.set_aspect("equal")
-    ax.set_title(f"{sid} ({scenario.scenario_type}) · {len(window)} failure-window states: "
-                 f"{len(kept)} recoverable, {len(lost)} unrecoverable", fontsize=9)
-    ax.legend(loc="upper right", fontsize=7)
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]")
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
+    render.save_figure(fig, ax, f"{sid} ({scenario.scenario_type}) · {len(window)} failure-window states: "
+                       f"{len(kept)} recoverable, {len(lost)} unrecoverable", out)
     return out
 
 
