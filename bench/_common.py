@@ -68,3 +68,33 @@ def emit(figures: dict) -> None:
     """The last line of every bench script: one JSON object of its figures."""
     sys.stdout.flush()
     print(json.dumps(figures, sort_keys=True))
+
+
+def registration_ms(cat, files: list, repeats: int, per_stage: int = 4) -> dict:
+    """Catalog cost of registering artifacts as the pipeline does (tasks.common.run_stage): a stage
+    attempt's files go in with its completion, one transaction. Times, per attempt (median ms),
+    `stage_finished` with ``per_stage`` files and with none; the difference over ``per_stage`` is
+    what one more artifact costs (``marginal``). ``standalone`` is one `register_artifact` call in
+    a session of its own (its own commit: the WAL fsync dominates it)."""
+    from r2lpl.storage import catalog as catalog_lib
+    from r2lpl.storage import resume
+
+    code = resume.code_version()
+    with_files, without, alone = [], [], []
+    for i in range(repeats):
+        for n, out in ((per_stage, with_files), (0, without)):
+            key = resume.stage_key("bench", {"attempt": i, "n": n}, [], code)
+            cat.stage_started("bench", 0, "bench", key, shard=str(i))
+            records = [catalog_lib.ArtifactRecord("bench", 0, "bench", str(i), f"part{j}", files[(i + j) % len(files)],
+                                                  "parquet", key, code) for j in range(n)]
+            t0 = time.perf_counter()
+            cat.stage_finished("bench", 0, "bench", key, "completed", shard=str(i), artifacts=records)
+            out.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        cat.register_artifact("bench", 0, "bench", f"alone{i}", "part", files[i % len(files)], "parquet", "alone", code)
+        alone.append((time.perf_counter() - t0) * 1e3)
+    med = {name: statistics.median(v) for name, v in
+           (("finish_with_files", with_files), ("finish_without", without), ("standalone", alone))}
+    med["marginal"] = max(0.0, (med["finish_with_files"] - med["finish_without"]) / per_stage)
+    med["per_stage"] = per_stage
+    return med

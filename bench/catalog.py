@@ -1,7 +1,9 @@
-"""Milliseconds of catalog bookkeeping per artifact: one `Catalog.register_artifact` call, each in
-its own short session as the pipeline makes them (attach the file, insert, detach with its
-checkpoint), on a catalog already holding --prefill artifacts (goal: <= 5 ms median). The
-view side is timed too: one `Catalog.query` over a view of --files Parquet files."""
+"""Milliseconds of catalog bookkeeping per artifact, on a catalog already holding --prefill
+artifacts (goal: <= 5 ms median): as the pipeline registers them, with their stage attempt's
+completion in one transaction (tasks.common.run_stage; ``register_ms`` is what one more file
+adds to that commit), and as one `Catalog.register_artifact` call in a short session of its
+own (attach, insert, commit, detach: ``register_standalone_ms``, bounded below by the disk's
+fsync). The view side is timed too: one `Catalog.query` over a view of --files Parquet files."""
 
 from __future__ import annotations
 
@@ -64,17 +66,21 @@ def main() -> None:
         query_ms = _common.median_time(
             lambda: cat.query("SELECT round, count(*) FROM rollout_events GROUP BY round"), repeats=10) * 1e3
         disk_ms = fsync_ms(tmp)
+        staged = _common.registration_ms(cat, files, args.registrations // 3)
         total = cat.query("SELECT count(*) AS n FROM artifacts").column("n")[0].as_py()
     times_ms.sort()
     median_ms = statistics.median(times_ms)
     p90_ms = times_ms[int(0.9 * (len(times_ms) - 1))]
-    print(f"register_artifact: median {median_ms:.2f} ms, p90 {p90_ms:.2f} ms, max {times_ms[-1]:.2f} ms over "
-          f"{args.registrations} calls (catalog ends with {total} artifacts); goal <= 5 ms: "
-          f"{'met' if median_ms <= 5 else 'NOT met'} (ratio {median_ms / 5:.2f})")
+    print(f"registered with its stage's completion: {staged['marginal']:.2f} ms per artifact (finishing an attempt: "
+          f"{staged['finish_without']:.2f} ms with no file, {staged['finish_with_files']:.2f} ms with "
+          f"{staged['per_stage']}); goal <= 5 ms: {'met' if staged['marginal'] <= 5 else 'NOT met'}")
+    print(f"register_artifact alone (own commit): median {median_ms:.2f} ms, p90 {p90_ms:.2f} ms, max "
+          f"{times_ms[-1]:.2f} ms over {args.registrations} calls (catalog ends with {total} artifacts)")
     print(f"CPU time per registration: {cpu_ms:.2f} ms (wall minus this is waiting: disk, other processes)")
     print(f"disk: write + fsync {disk_ms:.2f} ms (register / fsync = {median_ms / disk_ms:.1f})")
     print(f"view query over {len(files)} files: {query_ms:.1f} ms (median of 10, views made per session)")
-    _common.emit({"register_ms": round(median_ms, 3), "register_p90_ms": round(p90_ms, 3), "fsync_ms": round(disk_ms, 3), "register_cpu_ms": round(cpu_ms, 3),
+    _common.emit({"register_ms": round(staged["marginal"], 3), "stage_finish_ms": round(staged["finish_without"], 3),
+                  "register_standalone_ms": round(median_ms, 3), "register_p90_ms": round(p90_ms, 3), "fsync_ms": round(disk_ms, 3), "register_cpu_ms": round(cpu_ms, 3),
                   "view_query_ms": round(query_ms, 1), "registrations": args.registrations})
 
 

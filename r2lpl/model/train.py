@@ -95,6 +95,25 @@ class PretrainResult:
 
 # --------------------------------------------------------------------------- schedule
 
+# Per preset, what differs from the paper's schedule (TrainConfig's defaults). The small presets
+# see ~25k samples, not nuPlan's millions: at lr 1e-4 with 1000 warm-up steps a cpu planner was
+# still far from converged after 30 epochs (3.5k steps, train loss 2.20, falling); lr 5e-4 with
+# 300 warm-up steps reached 1.71 in 12 epochs.
+PRESET_OVERRIDES: dict[str, dict] = {
+    "tiny": {"lr": 5e-4, "warmup_steps": 300, "epochs": 20},
+    "cpu": {"lr": 5e-4, "warmup_steps": 300, "epochs": 20},
+    "paper": {},
+}
+
+
+def preset_train_config(preset: str, **overrides) -> TrainConfig:
+    """TrainConfig for a planner preset (PRESET_OVERRIDES), then ``overrides`` (None = keep)."""
+    if preset not in PRESET_OVERRIDES:
+        raise ValueError(f"unknown preset {preset!r}: choose one of {', '.join(PRESET_OVERRIDES)}")
+    fields = {**PRESET_OVERRIDES[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    return TrainConfig(**fields)
+
+
 def learning_rate(step: int, total_steps: int, cfg: TrainConfig) -> float:
     """METHOD.md §3 schedule at optimiser step ``step`` (0-based): linear warm-up to cfg.lr over
     min(warmup_steps, warmup_fraction x total) steps, then cosine decay to cfg.min_lr at the end."""
@@ -291,7 +310,8 @@ def pretrain_from_scenarios(train_set: types.ScenarioSet, val_set: types.Scenari
     return a per-scenario progress callback for the sampling stages."""
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    figures: dict = {"preset": preset}
+    figures: dict = {"preset": preset, "targets": {"strategy": target_cfg.strategy, "num_nearest": target_cfg.num_nearest},
+                     "train_config": dataclasses.asdict(train_cfg)}
     t0 = time.perf_counter()
     if val_set is None:
         train_set, val_set = split_holdout(train_set)

@@ -363,6 +363,11 @@ class Preset(str, enum.Enum):
     paper = "paper"
 
 
+class TargetStrategy(str, enum.Enum):
+    distance = "distance"
+    scorer = "scorer"
+
+
 @app.command()
 def pretrain(
     scenarios: Annotated[pathlib.Path, typer.Option(help="Training scenario set folder (FORMAT.md).")],
@@ -371,7 +376,15 @@ def pretrain(
     val_scenarios: Annotated[Optional[pathlib.Path], typer.Option(
         help="Validation set: its loss and the checkpoint's closed-loop NR score (default: the loss on "
              "held-out training scenarios, no closed loop).")] = None,
-    epochs: Annotated[int, typer.Option(min=1, help="Passes over the samples (METHOD.md: 30).")] = 30,
+    epochs: Annotated[Optional[int], typer.Option(
+        min=1, help="Passes over the samples (default per preset: cpu/tiny 20, paper 30 as METHOD.md).")] = None,
+    lr: Annotated[Optional[float], typer.Option(
+        min=0.0, help="Peak learning rate (default per preset: cpu/tiny 5e-4, paper 1e-4).")] = None,
+    warmup_steps: Annotated[Optional[int], typer.Option(
+        min=0, help="Warm-up steps (default per preset: cpu/tiny 300, paper 1000).")] = None,
+    targets: Annotated[Optional[TargetStrategy], typer.Option(
+        help="Expert-state targets (METHOD.md §3): distance to the expert future, or Q of the nearest "
+             "anchors (scorer; biased to speed with a 1024-anchor library, see README).")] = None,
     max_steps: Annotated[Optional[int], typer.Option(min=1, help="Stop after this many optimiser steps.")] = None,
     stride: Annotated[int, typer.Option(min=1, help="Simulation steps between expert samples.")] = 5,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the library, initialisation and batches.")] = 0,
@@ -385,7 +398,11 @@ def pretrain(
     if val_scenarios:  # the same folder is read once: its maps are then built once
         same = val_scenarios.resolve() == scenarios.resolve()
         val_set = train_set if same else _read_set(val_scenarios)
-    cfg = train_lib.TrainConfig(epochs=epochs, max_steps=max_steps, seed=seed)
+    from r2lpl.model import targets as targets_lib
+
+    cfg = train_lib.preset_train_config(preset.value, epochs=epochs, lr=lr, warmup_steps=warmup_steps,
+                                        max_steps=max_steps, seed=seed)
+    target_cfg = targets_lib.TargetConfig(strategy=(targets or TargetStrategy(targets_lib.PRETRAIN_STRATEGY)).value)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
                   transient=True) as progress:
@@ -404,7 +421,8 @@ def pretrain(
 
         try:
             figures = train_lib.pretrain_from_scenarios(train_set, val_set, preset.value, out, cfg, stride,
-                                                        workers, on_stage=on_stage, on_progress=on_progress)
+                                                        workers, target_cfg, on_stage=on_stage,
+                                                        on_progress=on_progress)
         except ValueError as e:
             _fail(str(e))
         if val_set is not None:

@@ -104,6 +104,9 @@ class PretrainConfig(_Section):
     epochs: int = pydantic.Field(10, ge=1)
     batch_size: int = pydantic.Field(64, ge=1)
     learning_rate: float = pydantic.Field(3e-4, gt=0.0)
+    # expert-state targets (METHOD.md §3, model.targets.TargetConfig.strategy): "distance" by
+    # default, see model.targets.PRETRAIN_STRATEGY for the measurement behind it
+    target_strategy: Literal["scorer", "distance"] = "distance"
     seed: int = pydantic.Field(0, ge=0)
     train: dict[str, Any] = {}  # further model.train.TrainConfig fields, passed through
 

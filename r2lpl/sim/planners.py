@@ -21,7 +21,10 @@ Differences of ``idm`` from the devkit (abstract_idm_planner.py, idm_planner.yam
   limit or the ego's speed), and the plan is sampled every 0.1 s (the devkit: 0.5 s);
 - the rollout steps semi-implicitly (s += v' dt: the devkit's Euler moves the first pose by the
   current speed, so an ego placed on its plan, as the perfect controller does, would never
-  change speed).
+  change speed);
+- the plan starts with a pose now on the route (`with_pose_now`, as ``pdm``'s): the devkit's starts
+  at the ego's own state, which our tracker reads as zero lateral error, and an ego beside its
+  route is then never steered back (idm scored 0 on every synth-random junction turn).
 """
 
 from __future__ import annotations
@@ -152,6 +155,36 @@ class LogReplayPlanner:
         return PlannedTrajectory(poses, self.times_s.copy())
 
 
+def with_pose_now(plan: PlannedTrajectory, ego_state: np.ndarray) -> PlannedTrajectory:
+    """The plan with a pose at t = 0 on its path (extrapolated back from its first two poses),
+    moved away from the ego by `lateral_gain_boost` x the ego's offset from it.
+
+    The tracker takes its reference now from a plan's pose at t = 0 and otherwise from the
+    ego's own pose, which zeroes the lateral error: a plan that starts beside the ego (as PDM's,
+    from the ego's projection on its path) is then never steered back to (on a 20 m bend the ego
+    drifts 2.4 m; with this pose, 0.6 m). The devkit's planners include the state now. The
+    tracker's lateral weight is light (q 1 against 10 on heading): at turning speeds it cuts a
+    junction's right turn by ~1.2-1.5 m; the boost (up to 3x the error below 4 m/s, none from
+    7 m/s) halves that without unsettling it at speed.
+    """
+    times = np.asarray(plan.times_s)
+    if times[0] <= 1e-9:
+        return plan
+    p = plan.poses
+    dt0 = times[0] / max(times[1] - times[0], 1e-9)
+    now = p[:, 0] - dt0 * (p[:, 1] - p[:, 0])
+    now[:, 2] = p[:, 0, 2] - dt0 * types.wrap_angle(p[:, 1, 2] - p[:, 0, 2])
+    n = np.stack([-np.sin(now[:, 2]), np.cos(now[:, 2])], -1)
+    lateral = np.sum((ego_state[:, :2] - now[:, :2]) * n, -1)
+    now[:, :2] -= (lateral_gain_boost(ego_state[:, 3]) * lateral)[:, None] * n
+    return PlannedTrajectory(np.concatenate([now[:, None], p], 1), np.r_[0.0, times])
+
+
+def lateral_gain_boost(speed_mps: np.ndarray) -> np.ndarray:
+    """Extra multiple of the lateral error shown to the tracker: 2 up to 4 m/s, 0 from 7 m/s."""
+    return np.clip(2.0 * (7.0 - np.asarray(speed_mps)) / 3.0, 0.0, 2.0)
+
+
 class ConstantVelocityPlanner:
     """The ego's current rear-axle speed along its current heading."""
 
@@ -273,8 +306,8 @@ class IDMPlanner:
 
         # 4. centre poses on the route -> rear axle
         pose = path.pose_at(rows, progress)
-        return PlannedTrajectory(_center_to_rear(pose[..., 0], pose[..., 1], pose[..., 2]),
-                                 self.times_s.copy())
+        plan = PlannedTrajectory(_center_to_rear(pose[..., 0], pose[..., 1], pose[..., 2]), self.times_s.copy())
+        return with_pose_now(plan, st)  # as pdm: a pose now on the route, so the tracker steers back to it
 
 
 PLANNERS: dict[str, Callable[[], Planner]] = {

@@ -151,6 +151,26 @@ class ArtifactRow:
         return store_lib.ArtifactFile(rel_path=self.path, sha256=self.sha256, rows=self.num_rows, bytes=self.num_bytes)
 
 
+@dataclasses.dataclass(frozen=True)
+class ArtifactRecord:
+    """A registration to make: a complete file of a stage attempt (``key``)."""
+
+    run: str
+    round: int
+    stage: str
+    shard: str | int | None
+    name: str
+    file: store_lib.ArtifactFile
+    format: str
+    key: str
+    code_version: str
+
+    def params(self) -> list:
+        f = self.file
+        return [self.run, self.round, self.stage, None if self.shard is None else str(self.shard), self.name,
+                f.rel_path, self.format, f.sha256, f.rows, f.bytes, self.key, self.code_version]
+
+
 _ARTIFACT_COLUMNS = ", ".join(f.name for f in dataclasses.fields(ArtifactRow))
 
 
@@ -393,14 +413,31 @@ class Catalog:
         """Record a complete file (after its atomic write); returns the artifact id.
 
         Call it between stage_started and stage_finished of ``key``: that is what lets
-        resume.cached tell a finished attempt's outputs from a crashed one's.
+        resume.cached tell a finished attempt's outputs from a crashed one's. A stage's own
+        files are better passed to stage_finished(..., artifacts=...): one commit for all.
         """
-        rows = self._write(
+        return self.register_artifacts([ArtifactRecord(run, round_, stage, shard, name, file, format, key,
+                                                       code_version)])[0]
+
+    def register_artifacts(self, records: Sequence["ArtifactRecord"]) -> list[int]:
+        """Record several complete files in one transaction; returns their ids in order."""
+        if not records:
+            return []
+        with self._session(read_only=False) as cur:
+            cur.execute("BEGIN")
+            ids = self._insert_artifacts(cur, records)
+            cur.execute("COMMIT")
+        return ids
+
+    @staticmethod
+    def _insert_artifacts(cur: duckdb.DuckDBPyConnection, records: Sequence["ArtifactRecord"]) -> list[int]:
+        # One multi-row INSERT: a commit costs ~7 ms (the WAL fsync), a row inside it ~0.1 ms.
+        values = ", ".join(["(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"] * len(records))
+        params = [v for r in records for v in r.params()]
+        rows = cur.execute(
             f"INSERT INTO {ALIAS}.artifacts (run, round, stage, shard, name, path, format, sha256, num_rows, "
-            "num_bytes, key, code_version) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
-            [run, round_, stage, None if shard is None else str(shard), name, file.rel_path, format, file.sha256,
-             file.rows, file.bytes, key, code_version])
-        return int(rows[0][0])
+            f"num_bytes, key, code_version) VALUES {values} RETURNING id", params).fetchall()
+        return sorted(int(r[0]) for r in rows)  # ids follow the VALUES order (one sequence)
 
     def stage_started(self, run: str, round_: int, stage: str, key: str, flow_run_id: str | None = None,
                       shard: str | int | None = None) -> int:
@@ -413,15 +450,21 @@ class Catalog:
         return int(rows[0][0])
 
     def stage_finished(self, run: str, round_: int, stage: str, key: str, status: str, error: str | None = None,
-                       flow_run_id: str | None = None, shard: str | int | None = None) -> int:
+                       flow_run_id: str | None = None, shard: str | int | None = None,
+                       artifacts: Sequence["ArtifactRecord"] = ()) -> int:
         """Close the latest running attempt of ``key`` with ``status`` (completed | failed | cached).
 
         With no running attempt (a cache hit is recorded without one) a finished row is
         inserted; but ``completed`` needs a started attempt, else its artifacts could not be
-        told apart. Returns the stage_runs id.
+        told apart. ``artifacts`` (completed only) are registered in the same transaction, so
+        a stage's files and its completion land together, in one commit. Returns the
+        stage_runs id.
         """
         if status not in STAGE_STATUSES or status == "running":
             raise ValueError(f"stage status {status!r}: use one of completed, failed, cached")
+        if artifacts and status != "completed":
+            raise ValueError(f"stage_finished({stage!r}, status={status!r}) with artifacts: only a completed "
+                             "attempt registers files")
         error = None if error is None else " ".join(str(error).split())
         flow_run_id = None if flow_run_id is None else str(flow_run_id)
         with self._session(read_only=False) as cur:
@@ -429,6 +472,8 @@ class Catalog:
             running = cur.execute(f"SELECT max(id) FROM {ALIAS}.stage_runs WHERE key = ? AND status = 'running'",
                                   [key]).fetchone()[0]
             if running is not None:
+                if artifacts:
+                    self._insert_artifacts(cur, artifacts)
                 cur.execute(f"UPDATE {ALIAS}.stage_runs SET status = ?, ended = current_timestamp, error = ?, "
                             "flow_run_id = coalesce(?, flow_run_id) WHERE id = ?",
                             [status, error, flow_run_id, running])

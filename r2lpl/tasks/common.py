@@ -3,13 +3,15 @@
 A stage (or one shard of it) is `run_stage`: derive its deterministic key (stage name, its
 config section, the sha256 of its inputs, the code version: `storage.resume.stage_key`),
 return the catalog's complete artifacts for that key when their files still hash right
-(status ``cached``), else compute, write atomically through the store, register, and record
-``completed`` (or ``failed`` with the error) in ``stage_runs``. The catalog is the source of
+(status ``cached``), else compute, write atomically through the store, and record ``completed``
+(or ``failed`` with the error) in ``stage_runs``: the files `register` collected during the
+compute are registered in that same transaction, one commit per stage however many files. The catalog is the source of
 truth; Prefect's own result cache is not used (tasks are ``NO_CACHE``).
 """
 
 from __future__ import annotations
 
+import contextvars
 import functools
 import hashlib
 import logging
@@ -24,6 +26,9 @@ from r2lpl.storage import resume
 from r2lpl.storage import store as store_lib
 
 LOG = logging.getLogger("r2lpl.tasks")
+# The registrations of the stage attempt computing now (run_stage), flushed with its completion.
+_Pending = tuple[pathlib.Path, str, list[catalog_lib.ArtifactRecord]]  # catalog file, key, records
+_PENDING: contextvars.ContextVar[_Pending | None] = contextvars.ContextVar("r2lpl_pending_artifacts", default=None)
 DEFAULT_STORE = "runs"
 
 
@@ -105,7 +110,14 @@ def logger() -> logging.Logger | logging.LoggerAdapter:
 
 def register(cat: catalog_lib.Catalog, *, run: str, round_: int, stage: str, shard: int | None, name: str,
              file, key: str, fmt: str = "parquet") -> ArtifactRef:
-    cat.register_artifact(run, round_, stage, shard, name, file, fmt, key, code_version())
+    """Register a complete file under ``key``: inside run_stage's compute, with the stage's
+    completion (one commit); outside one, at once."""
+    record = catalog_lib.ArtifactRecord(run, round_, stage, shard, name, file, fmt, key, code_version())
+    pending = _PENDING.get()
+    if pending is not None and pending[0] == cat.path and pending[1] == key:
+        pending[2].append(record)
+    else:
+        cat.register_artifacts([record])
     return ArtifactRef.of(file)
 
 
@@ -135,13 +147,17 @@ def run_stage(root: str | os.PathLike, *, run: str, round_: int, stage: str, sec
         return StageResult(stage=stage, key=key, status="cached", files=tuple(ArtifactRef.of(f) for f in check.files))
     if check.damaged:
         log.warning("%s: recomputing: %s (key %s)", what, check.reason, key[:12])
+    pending: list[catalog_lib.ArtifactRecord] = []
+    token = _PENDING.set((cat.path, key, pending))
     try:
         files = tuple(compute(key))
-    except BaseException as e:
+    except BaseException as e:  # files written so far stay unregistered: nothing will reuse them
         cat.stage_finished(run, round_, stage, key, "failed", error=f"{type(e).__name__}: {e}",
                            flow_run_id=frid, shard=shard)
         raise
-    cat.stage_finished(run, round_, stage, key, "completed", flow_run_id=frid, shard=shard)
+    finally:
+        _PENDING.reset(token)
+    cat.stage_finished(run, round_, stage, key, "completed", flow_run_id=frid, shard=shard, artifacts=pending)
     log.info("%s: computed %d artifact(s) (key %s)", what, len(files), key[:12])
     return StageResult(stage=stage, key=key, status="completed", files=files)
 

@@ -91,7 +91,8 @@ def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, ancho
         for part_name, part_set in (("train", train_set), ("val", val_set)):
             if not len(part_set):  # a one-scenario set holds nothing out: no validation samples
                 continue
-            part = samples.expert_samples(part_set, library, feature_cfg, targets.TargetConfig(),
+            part = samples.expert_samples(part_set, library, feature_cfg,
+                                          targets.TargetConfig(strategy=cfg.target_strategy),
                                           stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers)
             rel = st.artifact_path(run, ROUND, "pretrain", "samples", shard=part_name, ext="npz")
             part.save(st.abspath(rel))  # atomic
@@ -100,7 +101,7 @@ def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, ancho
         return out
 
     res = common.run_stage(root, run=run, round_=ROUND, stage="samples",
-                           section=_section(cfg, "preset", "stride_steps", "val_fraction"),
+                           section=_section(cfg, "preset", "stride_steps", "val_fraction", "target_strategy"),
                            inputs=[scen.sha256, anchors_ref.sha256], compute=compute)
     val = [f for f in res.files if f.rel_path.endswith("/samples-val.npz")]
     return res.file("/samples-train.npz"), (val[0] if val else None)

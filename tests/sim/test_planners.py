@@ -101,8 +101,12 @@ def test_log_replay_returns_the_logged_rear_axle_poses_and_carries_on_where_it_e
 def test_idm_planner_follows_the_route_centreline_towards_the_speed_limit(road) -> None:
     planner = planners.make_planner("idm")
     plan = planner.plan(observation(road, ego_state(20.0, 5.0, y=0.6)))
-    np.testing.assert_allclose(plan.poses[0, :, 1], 0.0, atol=1e-9)  # snapped to the centreline
-    step = np.diff(plan.poses[0, :, 0]) / 0.1
+    assert plan.times_s[0] == 0.0 and len(plan.times_s) == 81  # a pose now, then 8 s at 0.1 s
+    np.testing.assert_allclose(plan.poses[0, 1:, 1], 0.0, atol=1e-9)  # snapped to the centreline
+    # the pose now lies on the path's line, beyond it from the ego (with_pose_now's boost at 5 m/s),
+    # so the tracker sees the 0.6 m offset and steers back
+    assert plan.poses[0, 0, 1] == pytest.approx(-planners.lateral_gain_boost(5.0) * 0.6)
+    step = np.diff(plan.poses[0, 1:, 0]) / 0.1
     assert (np.diff(step) > 0).all() and 10.0 < step[-1] < 15.0  # IDM towards the 15 m/s limit
 
 

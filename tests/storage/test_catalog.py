@@ -114,6 +114,26 @@ def test_stage_runs_record_status_times_error_and_flow_run(tmp_path) -> None:
         cat.stage_finished("demo", 1, "rollout", "k9", "completed")
 
 
+def test_a_completed_attempt_registers_its_files_in_the_same_transaction(tmp_path) -> None:
+    store, cat = store_lib.Store(tmp_path), catalog_lib.Catalog(tmp_path)
+    files = [store.write_parquet(store.artifact_path("demo", 1, "mine", "mined_frames", s), _mined(2 + s))
+             for s in range(3)]
+    records = [catalog_lib.ArtifactRecord("demo", 1, "mine", s, "mined_frames", f, "parquet", "k1", "v0")
+               for s, f in enumerate(files)]
+    start = cat.stage_started("demo", 1, "mine", "k1")
+    with pytest.raises(ValueError, match="only a completed attempt"):
+        cat.stage_finished("demo", 1, "mine", "k1", "failed", artifacts=records)
+    start = cat.stage_started("demo", 1, "mine", "k1")
+    done = cat.stage_finished("demo", 1, "mine", "k1", "completed", artifacts=records)
+    rows = cat.query("SELECT id, shard, path, num_rows FROM artifacts ORDER BY id").to_pylist()
+    assert [(r["shard"], r["path"], r["num_rows"]) for r in rows] == [
+        (str(s), f.rel_path, 2 + s) for s, f in enumerate(files)]  # in the order given
+    assert done == start and all(r["id"] > start for r in rows)  # inside the attempt's window
+    assert [r.path for r in cat.attempt_artifacts("k1")[1]] == [f.rel_path for f in files]
+    ids = cat.register_artifacts(records[:2])
+    assert ids == sorted(ids) and len(ids) == 2 and cat.register_artifacts([]) == []
+
+
 def test_read_only_queries_refuse_writes_and_bad_sql_is_one_line(tmp_path) -> None:
     cat = catalog_lib.Catalog(tmp_path)
     cat.init()

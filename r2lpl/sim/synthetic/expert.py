@@ -10,7 +10,7 @@ tracker needs (each item measured on the generator's scenarios):
   ego's place; the generator re-simulates them behind the expert's drive);
 - proposals along the centreline only (LATERAL_OFFSETS_M: PDM's 1 m side-steps leave the
   lane after tight turns, dodging time-to-collision with queued oncoming cars);
-- a pose now (`pdm.with_pose_now`, which ``pdm`` itself now adds to every plan; kept here for
+- a pose now (`planners.with_pose_now`, which ``pdm`` itself now adds to every plan; kept here for
   the plans it holds between replans);
 - replanning at 5 Hz (REPLAN_EVERY), holding the plan in between (PDM costs ~3 ms a
   scenario-step; with logged futures reacting later costs nothing).
@@ -74,10 +74,10 @@ class LoggedFutures:
             times = last.times_s - (obs.step - step) * obs.dt
             keep = times > 1e-9
             plan = planners_lib.PlannedTrajectory(last.poses[:, keep], times[keep])
-            return pdm.with_pose_now(plan, obs.ego_state) if self.pose_now else plan
+            return planners_lib.with_pose_now(plan, obs.ego_state) if self.pose_now else plan
         plan = self._plan(obs)
         self._last = (obs.step, plan)
-        return pdm.with_pose_now(plan, obs.ego_state) if self.pose_now else plan
+        return planners_lib.with_pose_now(plan, obs.ego_state) if self.pose_now else plan
 
     def _plan(self, obs: planners_lib.Observation) -> planners_lib.PlannedTrajectory:
         future = getattr(obs, "objects_future", None)
