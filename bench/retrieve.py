@@ -84,7 +84,16 @@ def run(result, rows, steps, library, controller: str) -> dict:
     return {"frames_per_s": n / wall, "cpu_frames_per_s": n / cpu, "ms": ms,
             "candidates": float(np.mean(num_cand)), "max_candidates": int(np.max(num_cand)),
             "retrieved": counts.retrieved, "unrecoverable": sum(counts.unrecoverable.values()),
-            "by_class": counts.by_class}
+            "by_class": counts.by_class, "outcomes": outcomes}
+
+
+def agreement(a: list, b: list) -> tuple[float, float]:
+    """Over frames both retrieve: the share with the same teacher anchor, and the mean |y* difference|."""
+    pairs = [(x, y) for x, y in zip(a, b) if isinstance(x, retrieve.RetrievedTarget) and isinstance(y, retrieve.RetrievedTarget)]
+    if not pairs:
+        return float("nan"), float("nan")
+    same = np.mean([x.teacher == y.teacher for x, y in pairs])
+    return float(same), float(np.mean([abs(x.best_score - y.best_score) for x, y in pairs]))
 
 
 def main() -> None:
@@ -97,19 +106,27 @@ def main() -> None:
     figures = {}
     print(f"{'controller':>10} {'frames/s':>9} {'cpu f/s':>8} {'cand':>6} {'preselect':>10} {'simulate':>9} "
           f"{'Q':>7} {'signals':>8} {'retrieved':>9} {'lost':>5}  classes")
-    for controller in ("lqr", "none"):
-        r = run(result, rows, steps, library, controller)
+    default = retrieve.RetrievalConfig().controller
+    runs = {}
+    for controller in (default, *(c for c in retrieve.CONTROLLERS if c != default)):
+        r = runs[controller] = run(result, rows, steps, library, controller)
         m = r["ms"]
         print(f"{controller:>10} {r['frames_per_s']:9.1f} {r['cpu_frames_per_s']:8.1f} {r['candidates']:6.0f} "
               f"{m['preselect']:8.1f}ms {m['simulate']:7.1f}ms {m['q']:5.1f}ms {m['signals']:6.1f}ms "
               f"{r['retrieved']:>9} {r['unrecoverable']:>5}  {r['by_class']}")
-        suffix = "" if controller == "lqr" else "_none"
+        suffix = "" if controller == default else "_" + controller.replace("-", "_")
         figures[f"frames_per_s{suffix}"] = round(r["frames_per_s"], 2)
         figures[f"cpu_frames_per_s{suffix}"] = round(r["cpu_frames_per_s"], 2)
         for k in ("preselect", "simulate", "q", "signals"):
             figures[f"{k}_ms{suffix}"] = round(m[k], 2)
         figures[f"candidates{suffix}"] = round(r["candidates"], 1)
-    figures.update({"k": library.size, "frames": len(rows), "goal_frames_per_s": 20})
+    for other in ("lqr", "lqr-batch"):
+        if other != default:
+            same, dy = agreement(runs[default]["outcomes"], runs[other]["outcomes"])
+            print(f"{default} vs {other}: same teacher anchor at {100 * same:.0f} % of the frames both retrieve, "
+                  f"mean |y* difference| {dy:.3f}")
+            figures[f"same_teacher_vs_{other.replace('-', '_')}"] = round(same, 3)
+    figures.update({"k": library.size, "frames": len(rows), "goal_frames_per_s": 20, "controller": default})
     _common.emit(figures)
 
 

@@ -217,7 +217,7 @@ class RetrieveConfig(_Section):
     route_distance_m: float = 6.0
     route_heading_deg: float = 60.0
     drivable_margin_m: float = 0.0
-    controller: Literal["lqr", "none"] = "lqr"
+    controller: Literal["lqr-batch", "lqr", "none"] = "lqr-batch"
     scorer: dict[str, Any] = {}
     ref_distance_scale_m: float = 1.75
     ref_heading_scale_rad: float = 0.25

@@ -395,6 +395,32 @@ def track(state, ref_poses, ref_times_s, dt: float, lqr_cfg: LQRConfig = LQRConf
     return bicycle_step(state, accel, steering_rate, dt, bicycle_cfg)
 
 
+def track_fixed_plans(state, grid_poses, dt: float, lqr_cfg: LQRConfig = LQRConfig(),
+                      bicycle_cfg: BicycleConfig = BicycleConfig()) -> np.ndarray:
+    """(B, K, 7) states after each of K steps of dt tracking fixed plans, fitted once.
+
+    grid_poses (B, K + 1, 3): each plan's rear-axle poses at 0, dt, ..., K dt from now (the
+    current pose first). As tuplan_garage's BatchLQRTracker (what PDM scores proposals with):
+    velocity and curvature are fitted once over the whole plan and sliced at every step (the
+    windows held at the plan's end), instead of `track`'s refit of the remaining plan per step.
+    Needs dt = the LQR discretisation (0.1 s).
+    """
+    assert abs(lqr_cfg.discretization_time_s - dt) < 1e-9, "the one-fit tracker needs dt = LQR discretisation"
+    state = np.asarray(state, dtype=np.float64)
+    ref = np.asarray(grid_poses, dtype=np.float64)
+    num, steps = ref.shape[0], ref.shape[1] - 1
+    out = np.empty((num, steps, NUM_STATES))
+    velocity, curvature = fit_velocity_curvature_profiles(
+        ref[..., 0], ref[..., 1], ref[..., 2], dt, lqr_cfg.jerk_penalty, lqr_cfg.curvature_rate_penalty)  # (B, K)
+    horizon = lqr_cfg.tracking_horizon
+    window = np.minimum(np.arange(steps)[:, None] + np.arange(horizon), steps - 1)  # (K, N)
+    for k in range(steps):
+        accel, rate = lqr_law(state, ref[:, k, 0], ref[:, k, 1], ref[:, k, 2],
+                              velocity[:, min(k + horizon, steps - 1)], curvature[:, window[k]], lqr_cfg)
+        out[:, k] = state = bicycle_step(state, accel, rate, dt, bicycle_cfg)
+    return out
+
+
 def perfect_track(state, ref_poses, ref_times_s, dt: float, cfg: BicycleConfig = BicycleConfig()):
     """The devkit's perfect tracking controller: the ego is placed on the plan at t + dt.
 

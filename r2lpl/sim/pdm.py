@@ -207,17 +207,8 @@ def simulate_proposals(ego_state: np.ndarray, poses: np.ndarray, cfg: PDMConfig,
         for k in range(steps):
             out[:, k] = state = controller_lib.track(state, poses, times - k * dt, dt, lqr)
         return out
-    assert abs(lqr.discretization_time_s - dt) < 1e-9, "the one-fit tracker needs dt = LQR discretisation"
     ref = np.concatenate([state[:, None, :3], poses], 1)  # (C, K + 1, 3) at 0, dt, ..., K dt
-    velocity, curvature = controller_lib.fit_velocity_curvature_profiles(
-        ref[..., 0], ref[..., 1], ref[..., 2], dt, lqr.jerk_penalty, lqr.curvature_rate_penalty)  # (C, K)
-    window = np.minimum(np.arange(steps)[:, None] + np.arange(lqr.tracking_horizon), steps - 1)  # (K, H)
-    for k in range(steps):
-        accel, rate = controller_lib.lqr_law(state, ref[:, k, 0], ref[:, k, 1], ref[:, k, 2],
-                                             velocity[:, min(k + lqr.tracking_horizon, steps - 1)],
-                                             curvature[:, window[k]], lqr)
-        out[:, k] = state = controller_lib.bicycle_step(state, accel, rate, dt)
-    return out
+    return controller_lib.track_fixed_plans(state, ref, dt, lqr)
 
 
 # ----------------------------------------------------------------------------- 4. score

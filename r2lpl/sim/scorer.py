@@ -162,8 +162,11 @@ def rollout_candidates(ego_state: np.ndarray, anchors_map_frame: np.ndarray, anc
 
     ego_state (7,) rear-axle state (controller.StateIndex); anchors_map_frame (C, H, 3) planned
     rear-axle poses at anchor_times_s (H,) [s] from now. ``"lqr"``: the devkit's two-stage
-    controller tracks each (fixed) plan, B = C, as time advances; ``"none"``: the plan is taken
-    as-is, interpolated at dt, 2 dt, ... with speed and acceleration from finite differences.
+    controller tracks each (fixed) plan, B = C, as time advances, refitting the rest of the plan
+    at every step; ``"lqr-batch"``: the same law and bicycle with the plan, interpolated at dt
+    from the current pose, fitted once (`controller.track_fixed_plans`, tuplan_garage's
+    BatchLQRTracker that PDM scores with; ~4x cheaper); ``"none"``: the plan is taken as-is,
+    interpolated at dt, 2 dt, ... with speed and acceleration from finite differences.
     """
     anchors = np.asarray(anchors_map_frame, dtype=np.float64)
     times = np.asarray(anchor_times_s, dtype=np.float64)
@@ -176,8 +179,13 @@ def rollout_candidates(ego_state: np.ndarray, anchors_map_frame: np.ndarray, anc
         speed = np.sum(disp * np.stack([np.cos(poses[:, :-1, 2]), np.sin(poses[:, :-1, 2])], -1), -1) / dt
         accel = np.diff(np.concatenate([state[:, None, controller_lib.StateIndex.VELOCITY], speed], 1), axis=1) / dt
         return CandidateRollout(poses[:, 1:], speed, accel)
+    if controller == "lqr-batch":
+        grid = _interpolate_plan(state[:, :3], anchors, times, dt * np.arange(num_steps + 1))  # (C, K + 1, 3)
+        out = controller_lib.track_fixed_plans(state, grid, dt)
+        si = controller_lib.StateIndex
+        return CandidateRollout(out[..., si.X:si.HEADING + 1], out[..., si.VELOCITY], out[..., si.ACCELERATION])
     if controller != "lqr":
-        raise ValueError(f"controller {controller!r}: choose 'lqr' or 'none'")
+        raise ValueError(f"controller {controller!r}: choose 'lqr', 'lqr-batch' or 'none'")
     out = np.zeros((num_cand, num_steps, controller_lib.NUM_STATES))
     for k in range(num_steps):
         state = controller_lib.track(state, anchors, times - k * dt, dt)

@@ -41,7 +41,7 @@ MODES = ("r2", "road")
 NO_VALID_ANCHOR = "no_valid_anchor"  # every preselected anchor has Q = 0
 NO_EXPERT_FUTURE = "no_expert_future"  # RoaD mode: the log has no future at this step
 UNRECOVERABLE_REASONS = (NO_VALID_ANCHOR, NO_EXPERT_FUTURE)
-CONTROLLERS = ("lqr", "none")
+CONTROLLERS = ("lqr", "lqr-batch", "none")
 SCORE_HORIZON_STEPS = 40  # 4 s of logged futures at 0.1 s are needed beyond "now"
 _MID_POSE = anchors_lib.ANCHOR_STEPS // 2 - 1  # pose at 2.0 s: the anchor's mid point
 _END_POSE = anchors_lib.ANCHOR_STEPS - 1  # pose at 4.0 s
@@ -71,8 +71,11 @@ class RetrievalConfig:
     route_distance_m: float = 6.0  # [m] to the route's reference path
     route_heading_deg: float = 60.0  # [deg] against the path's heading
     drivable_margin_m: float = 0.0  # [m] (ours) mid/end rear axle at most this far outside the drivable area
-    # 3. Q: "lqr" = feasible under the tracker (the method's code, METHOD.md "feasible"); "none" = as planned
-    controller: str = "lqr"
+    # 3. Q: feasible under the tracker (the method's code, METHOD.md "feasible"): "lqr-batch" (default)
+    # fits each anchor once and tracks it, as PDM scores its proposals (tuplan_garage's batch
+    # tracker; 8 ms per frame of ~400 anchors against 30 ms, bench/retrieve.py); "lqr" refits the
+    # rest of the anchor every step (the devkit's closed-loop tracker); "none" = as planned
+    controller: str = "lqr-batch"
     scorer: scorer_lib.ScorerConfig = scorer_lib.ScorerConfig()
     # 4. signals (all ours). c^ref = exp(-mean dist / ref_distance_scale_m - mean |dpsi| / ref_heading_scale_rad)
     ref_distance_scale_m: float = 1.75  # [m] half a lane: e^-1 at a mean half-lane offset

@@ -162,6 +162,26 @@ def test_batched_equals_per_sample():
                                  for i in range(5)]), rtol=1e-12, atol=1e-12)
 
 
+def test_one_fit_tracking_of_fixed_plans_starts_like_the_refitting_tracker_and_follows_the_plan():
+    states, plans, times = _five_cases()
+    grid = np.concatenate([states[:, None, :3], plans], 1)  # (5, 41, 3) at 0, 0.1, ..., 4.0 s
+    once = controller.track_fixed_plans(states, grid, DT_S)
+    assert once.shape == (5, 40, 7)
+    refit, state = [], states
+    for k in range(40):
+        state = controller.track(state, plans, times - k * DT_S, DT_S)
+        refit.append(state)
+    refit = np.stack(refit, 1)
+    # the first step fits the same plan from the same state: the same commands
+    np.testing.assert_allclose(once[:, 0], refit[:, 0], atol=1e-9)
+    # then both follow the plan; the one fit never drifts from it by more than the refit does + 0.2 m
+    err_once = np.hypot(*(once[:, :, :2] - plans[:, :, :2]).transpose(2, 0, 1)).max(1)
+    err_refit = np.hypot(*(refit[:, :, :2] - plans[:, :, :2]).transpose(2, 0, 1)).max(1)
+    assert np.all(err_once <= err_refit + 0.2), (err_once, err_refit)
+    with pytest.raises(AssertionError, match="discretisation"):
+        controller.track_fixed_plans(states, grid, 0.05)
+
+
 def test_batched_per_row_time_grids_equal_per_sample():
     states, plans, times = _five_cases()
     # Rows with their own grids: 0.2 s anchors, a plan starting now, a short one held at its end.
