@@ -75,7 +75,7 @@ def registration_ms(cat, files: list, repeats: int, per_stage: int = 4) -> dict:
     attempt's files go in with its completion, one transaction. Times, per attempt (median ms),
     `stage_finished` with ``per_stage`` files and with none; the difference over ``per_stage`` is
     what one more artifact costs (``marginal``). ``standalone`` is one `register_artifact` call in
-    a session of its own (its own commit: the WAL fsync dominates it)."""
+    a session of its own, with a commit of its own."""
     from r2lpl.storage import catalog as catalog_lib
     from r2lpl.storage import resume
 

@@ -104,13 +104,10 @@ class SampleSet:
 
     def save(self, path: str | os.PathLike) -> pathlib.Path:
         """Write as one .npz (no pickle), atomically and byte-deterministically."""
-        path = pathlib.Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {_FEATURE_PREFIX + k: v for k, v in self.features.to_numpy_dict().items()}
         arrays.update({k: np.asarray(getattr(self, k)) for k in _ARRAY_FIELDS})
         arrays["library_id"] = np.str_(self.library_id)
-        io_lib.save_npz(path, arrays)
-        return path
+        return io_lib.save_npz(path, arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "SampleSet":

@@ -18,6 +18,7 @@ from typing import Any, ClassVar, Literal, Optional
 import pydantic
 import yaml
 
+from r2lpl.model import targets as targets_lib
 from r2lpl.sim import runner as sim_runner
 from r2lpl.sim import types as sim_types
 from r2lpl.sim.synthetic import splits
@@ -104,9 +105,9 @@ class PretrainConfig(_Section):
     epochs: int = pydantic.Field(10, ge=1)
     batch_size: int = pydantic.Field(64, ge=1)
     learning_rate: float = pydantic.Field(3e-4, gt=0.0)
-    # expert-state targets (METHOD.md §3, model.targets.TargetConfig.strategy): "distance" by
-    # default, see model.targets.PRETRAIN_STRATEGY for the measurement behind it
-    target_strategy: Literal["scorer", "distance"] = "distance"
+    # expert-state targets (METHOD.md §3, model.targets.TargetConfig.strategy); the default and
+    # the measurement behind it: model.targets.PRETRAIN_STRATEGY
+    target_strategy: Literal["scorer", "distance"] = targets_lib.PRETRAIN_STRATEGY
     seed: int = pydantic.Field(0, ge=0)
     train: dict[str, Any] = {}  # further model.train.TrainConfig fields, passed through
 

@@ -182,14 +182,13 @@ def rollout_candidates(ego_state: np.ndarray, anchors_map_frame: np.ndarray, anc
     if controller == "lqr-batch":
         grid = _interpolate_plan(state[:, :3], anchors, times, dt * np.arange(num_steps + 1))  # (C, K + 1, 3)
         out = controller_lib.track_fixed_plans(state, grid, dt)
-        si = controller_lib.StateIndex
-        return CandidateRollout(out[..., si.X:si.HEADING + 1], out[..., si.VELOCITY], out[..., si.ACCELERATION])
-    if controller != "lqr":
+    elif controller == "lqr":
+        out = np.zeros((num_cand, num_steps, controller_lib.NUM_STATES))
+        for k in range(num_steps):
+            state = controller_lib.track(state, anchors, times - k * dt, dt)
+            out[:, k] = state
+    else:
         raise ValueError(f"controller {controller!r}: choose 'lqr', 'lqr-batch' or 'none'")
-    out = np.zeros((num_cand, num_steps, controller_lib.NUM_STATES))
-    for k in range(num_steps):
-        state = controller_lib.track(state, anchors, times - k * dt, dt)
-        out[:, k] = state
     si = controller_lib.StateIndex
     return CandidateRollout(out[..., si.X:si.HEADING + 1], out[..., si.VELOCITY], out[..., si.ACCELERATION])
 

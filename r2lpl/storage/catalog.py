@@ -431,7 +431,7 @@ class Catalog:
 
     @staticmethod
     def _insert_artifacts(cur: duckdb.DuckDBPyConnection, records: Sequence["ArtifactRecord"]) -> list[int]:
-        # One multi-row INSERT: a commit costs ~7 ms (the WAL fsync), a row inside it ~0.1 ms.
+        # One multi-row INSERT: a commit costs ~7 ms here (the durable commit), a row inside it ~0.1 ms.
         values = ", ".join(["(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"] * len(records))
         params = [v for r in records for v in r.params()]
         rows = cur.execute(
