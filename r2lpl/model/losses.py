@@ -54,13 +54,17 @@ def anchor_score_loss(logits: torch.Tensor, target_scores: torch.Tensor, candida
 
 
 def candidate_subset(target_ids: torch.Tensor, num_anchors: int, num_candidates: int,
-                     generator: torch.Generator, target_scores: torch.Tensor | None = None) -> torch.Tensor:
+                     generator: torch.Generator, target_scores: torch.Tensor | None = None,
+                     num_negatives: int = 0) -> torch.Tensor:
     """Candidate anchors C(s) (B, min(num_candidates, K)) int64 for sparse targets (B, T), -1 padded.
 
-    Every supervised anchor comes first (with target_scores given: the teacher, then the other
-    positives, then the supervised zeros, so the teacher is always in and positives win when T
-    exceeds the budget), then random other anchors as negatives (METHOD.md §3, code: 128-256
-    candidates). Ids are distinct per row; the draw is deterministic given the generator.
+    Supervised anchors come first (with target_scores given: the teacher, then the other
+    positives by y, then the supervised zeros, so the teacher is always in), then random other
+    anchors as negatives (METHOD.md §3, code: 128-256 candidates). At least
+    min(num_negatives, C // 2) places go to random anchors when C < K: a retrieved sample can
+    carry 256 positives, and a subset made of them alone never shows the policy an unsafe
+    anchor, so nothing holds the logits of the other K - C down. A random anchor that is itself
+    supervised keeps its y. Ids are distinct per row; the draw is deterministic given the generator.
     """
     ids = target_ids.long()
     bsz = ids.shape[0]
@@ -69,6 +73,7 @@ def candidate_subset(target_ids: torch.Tensor, num_anchors: int, num_candidates:
     supervised = ids >= 0
     rows = torch.arange(bsz)[:, None].expand_as(ids)
     boost = torch.full(ids.shape, _SUPERVISED_KEY, dtype=torch.float64)
+    rank_key = torch.zeros(ids.shape, dtype=torch.float64)  # ties keep column order (stable sort)
     if target_scores is not None:
         y = torch.where(supervised, target_scores.double(), torch.zeros((), dtype=torch.float64))
         boost = torch.where(y > 0, _POSITIVE_KEY, _SUPERVISED_KEY)
@@ -76,7 +81,14 @@ def candidate_subset(target_ids: torch.Tensor, num_anchors: int, num_candidates:
         teacher = torch.zeros(ids.shape, dtype=torch.bool)
         teacher[torch.arange(bsz), best] = (y.gather(1, best[:, None])[:, 0] > 0)
         boost = torch.where(teacher, _TEACHER_KEY, boost)
-    key[rows[supervised], ids[supervised]] += boost[supervised]
+        rank_key = boost * 4.0 + y.clamp(max=1.0)  # teacher, positives by y, supervised zeros
+    kept = supervised
+    if width < num_anchors:
+        room = width - min(int(num_negatives), width // 2)  # supervised places
+        order = torch.argsort(torch.where(supervised, rank_key, -torch.inf), dim=1, descending=True, stable=True)
+        rank = torch.empty_like(order).scatter_(1, order, torch.arange(ids.shape[1]).expand(ids.shape).contiguous())
+        kept = supervised & (rank < room)
+    key[rows[kept], ids[kept]] += boost[kept]
     return torch.argsort(key, dim=1, descending=True, stable=True)[:, :width]
 
 

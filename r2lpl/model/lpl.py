@@ -55,6 +55,7 @@ class LPLConfig:
     warmup_steps: int = 0  # linear warm-up steps (ours; the round starts from a trained policy)
     weight_decay: float = 0.01  # AdamW (code, as pretraining)
     num_candidates: int = 256  # candidate subset C(s) of L_AS (METHOD.md §3, code: 128-256)
+    num_negatives: int = 128  # ... of which at least this many (<= C/2) are random anchors (ours, losses.candidate_subset)
     eps: float = 1.0  # softmax temperature of q^θ in L_AS
     lambda_kl: float = 0.1  # λ_KL in L_AS (paper)
     # variants (METHOD.md §7)
@@ -78,6 +79,8 @@ class LPLConfig:
         for name in ("lambda_rep", "lambda_der", "lambda_e", "expert_mix_ratio", "warmup_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"lpl config: {name} must be >= 0, got {getattr(self, name)}")
+        if self.num_negatives < 0:
+            raise ValueError(f"lpl config: num_negatives must be >= 0, got {self.num_negatives}")
         if self.eps <= 0 or self.eps_d <= 0:
             raise ValueError(f"lpl config: eps and eps_d must be > 0, got {self.eps}, {self.eps_d}")
 
@@ -360,7 +363,7 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
                 mem, mem_ptr = mem_order[mem_ptr:mem_ptr + want], mem_ptr + want
             idx = torch.from_numpy(np.concatenate([main, mem]))
             ids, scores = rows.target_ids[idx], rows.target_scores[idx]
-            cand = losses.candidate_subset(ids, k, cfg.num_candidates, gen, scores)  # (B, C)
+            cand = losses.candidate_subset(ids, k, cfg.num_candidates, gen, scores, cfg.num_negatives)  # (B, C)
             y = losses.dense_candidate_targets(cand, ids, scores, k)  # (B, C)
             feats = rows.feats.take(idx)
             logits = model(feats, cand)  # (B, C)

@@ -45,6 +45,7 @@ class TrainConfig:
     weight_decay: float = 0.01  # AdamW (code)
     min_lr: float = 1e-5  # cosine floor (code)
     num_candidates: int = 256  # candidate subset C(s) (code: 128-256)
+    num_negatives: int = 128  # ... of which at least this many (<= C/2) are random anchors (ours, losses.candidate_subset)
     eps: float = 1.0  # softmax temperature of q^θ
     lambda_kl: float = 0.1  # paper
     seed: int = 0
@@ -137,7 +138,7 @@ def _batch_loss(model: torch.nn.Module, feats, sample_ids: torch.Tensor, target_
                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """L_AS per sample (B,) and whether it counts (B,) for the samples sample_ids."""
     ids, scores = target_ids[sample_ids], target_scores[sample_ids]
-    cand = losses.candidate_subset(ids, num_anchors, cfg.num_candidates, generator, scores)  # (B, C)
+    cand = losses.candidate_subset(ids, num_anchors, cfg.num_candidates, generator, scores, cfg.num_negatives)  # (B, C)
     y = losses.dense_candidate_targets(cand, ids, scores, num_anchors)  # (B, C)
     logits = model(feats.take(sample_ids), cand)  # (B, C)
     loss, teacher = losses.anchor_score_loss(logits, y, torch.ones_like(cand, dtype=torch.bool), cfg.eps,

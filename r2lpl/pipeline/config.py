@@ -110,6 +110,10 @@ class PretrainConfig(_Section):
     target_strategy: Literal["scorer", "distance"] = targets_lib.PRETRAIN_STRATEGY
     seed: int = pydantic.Field(0, ge=0)
     train: dict[str, Any] = {}  # further model.train.TrainConfig fields, passed through
+    # a trained checkpoint to start from instead of pretraining (its anchor library becomes the
+    # run's; expert samples for the expert mix are still made from `scenarios`): the variants
+    # of one experiment share one base
+    base_checkpoint: Optional[str] = None
 
 
 class LPLConfig(_Section):
@@ -131,6 +135,7 @@ class LPLConfig(_Section):
     warmup_steps: int = pydantic.Field(0, ge=0)
     weight_decay: float = pydantic.Field(0.01, ge=0.0)
     num_candidates: int = pydantic.Field(256, ge=1)
+    num_negatives: int = pydantic.Field(128, ge=0)  # random anchors reserved in C(s)
     eps: float = pydantic.Field(1.0, gt=0.0)
     lambda_kl: float = pydantic.Field(0.1, ge=0.0)
     use_memory: bool = True

@@ -50,16 +50,50 @@ def make_anchors(root: str, run: str, scen: scenarios_task.ScenarioSetRef,
     st, cat = common.open_store(root)
 
     def compute(key: str) -> list[common.ArtifactRef]:
-        lib = train.build_library(scenarios_task.load_set(root, scen), anchors.PRESET_K[cfg.preset], seed=cfg.seed,
-                                  stride_steps=cfg.stride_steps)
+        if cfg.base_checkpoint:
+            lib = base_model(cfg)[1]
+        else:
+            lib = train.build_library(scenarios_task.load_set(root, scen), anchors.PRESET_K[cfg.preset],
+                                      seed=cfg.seed, stride_steps=cfg.stride_steps)
         rel = st.artifact_path(run, ROUND, "pretrain", "anchors", ext="npz")
         anchors.save_library(lib, st.abspath(rel))  # atomic
         return [common.register(cat, run=run, round_=ROUND, stage="anchors", shard=None, name="anchors",
                                 file=common.file_of(st, rel, lib.size), key=key, fmt="npz")]
 
-    res = common.run_stage(root, run=run, round_=ROUND, stage="anchors", section=_section(cfg, "preset", "seed", "stride_steps"),
-                           inputs=[scen.sha256], compute=compute)
+    res = common.run_stage(root, run=run, round_=ROUND, stage="anchors",
+                           section=_section(cfg, "preset", "seed", "stride_steps", "base_checkpoint"),
+                           inputs=[scen.sha256, *base_inputs(cfg)], compute=compute)
     return res.files[0]
+
+
+def base_model(cfg: "config_lib.PretrainConfig"):
+    """(model, library, meta) of ``base_checkpoint``, refused (one line naming the field and
+    the file) when it is missing, unreadable or made with another preset."""
+    from r2lpl.model import checkpoint, planner
+
+    path = cfg.base_checkpoint
+    try:
+        model, lib, meta = checkpoint.load_checkpoint(path)
+    except ValueError as e:
+        raise ValueError(f"pretrain.base_checkpoint: {e}") from None
+    want = planner.PlannerConfig.preset(cfg.preset)
+    have = dataclasses.replace(model.cfg, num_anchors=want.num_anchors)
+    if have != want:
+        raise ValueError(f"pretrain.base_checkpoint: {path}: a planner unlike preset {cfg.preset!r}; "
+                         f"give a {cfg.preset} checkpoint or set pretrain.preset to its preset")
+    return model, lib, meta
+
+
+def base_inputs(cfg: "config_lib.PretrainConfig") -> list[str]:
+    """The base checkpoint's sha256 as a stage input (so a changed file is not reused)."""
+    from r2lpl.storage import store
+
+    if not cfg.base_checkpoint:
+        return []
+    if not os.path.isfile(cfg.base_checkpoint):
+        raise ValueError(f"pretrain.base_checkpoint: {cfg.base_checkpoint}: no such file; "
+                         "give the path of a saved checkpoint (planner.pt)")
+    return [store.sha256_file(cfg.base_checkpoint)]
 
 
 def planner_config(preset: str, library):
@@ -131,6 +165,12 @@ def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_
         library = anchors.load_library(st.abspath(anchors_ref.rel_path))
         planner_cfg = planner_config(cfg.preset, library)
         rel = st.artifact_path(run, ROUND, "train", "checkpoint", ext="pt")
+        if cfg.base_checkpoint:  # the given base, copied in whole (atomic)
+            base_model(cfg)
+            log.info("pretrain: starting from base checkpoint %s", cfg.base_checkpoint)
+            copied = st.write_with(rel, lambda tmp: shutil.copyfile(cfg.base_checkpoint, tmp))
+            return [common.register(cat, run=run, round_=ROUND, stage="train", shard=None, name="checkpoint",
+                                    file=copied, key=key, fmt="pt")]
         work = pathlib.Path(st.abspath(rel)).with_name(f".pretrain-{key[:12]}")
         shutil.rmtree(work, ignore_errors=True)
         result = train.pretrain(samples.SampleSet.load(st.abspath(samples_train.rel_path)),
@@ -146,8 +186,10 @@ def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_
                                 file=common.file_of(st, rel), key=key, fmt="pt")]
 
     res = common.run_stage(root, run=run, round_=ROUND, stage="train",
-                           section=_section(cfg, "preset", "epochs", "batch_size", "learning_rate", "seed", "train"),
-                           inputs=[anchors_ref.sha256, samples_train.sha256] + ([samples_val.sha256] if samples_val else []),
+                           section=_section(cfg, "preset", "epochs", "batch_size", "learning_rate", "seed", "train",
+                                            "base_checkpoint"),
+                           inputs=[anchors_ref.sha256, samples_train.sha256, *base_inputs(cfg)]
+                           + ([samples_val.sha256] if samples_val else []),
                            compute=compute)
     return res.files[0]
 

@@ -86,3 +86,26 @@ def test_a_small_budget_keeps_positives_before_supervised_zeros() -> None:
     # fewer anchors than the budget: every anchor once
     cand = losses.candidate_subset(ids, 6 + 1, 256, torch.Generator().manual_seed(0), scores)
     assert sorted(cand[0].tolist()) == list(range(7))
+
+
+def test_a_subset_full_of_positives_keeps_room_for_random_negatives() -> None:
+    # a retrieved sample with 256 positives, C = 256 of K = 1024: without reserved room every
+    # candidate is a positive and the policy never sees an anchor it should not drive
+    ids = torch.arange(256)[None] * 4  # anchors 0, 4, ..., 1020
+    scores = torch.linspace(0.1, 0.9, 256)[None].flip(1)  # anchor 0 best, y falling with the id
+    plain = losses.candidate_subset(ids, 1024, 256, torch.Generator().manual_seed(0), scores)
+    assert set(plain[0].tolist()) == set(ids[0].tolist())
+    cand = losses.candidate_subset(ids, 1024, 256, torch.Generator().manual_seed(0), scores, num_negatives=128)
+    row = cand[0].tolist()
+    assert len(set(row)) == 256 and row[0] == 0  # the teacher first
+    assert set(row[:128]) == set(ids[0, :128].tolist())  # the 128 best positives by y
+    others = [a for a in row[128:] if a % 4 != 0]
+    assert len(others) >= 0.7 * 128  # mostly unsupervised anchors (3 of 4 anchors are)
+    y = losses.dense_candidate_targets(cand, ids, scores, 1024)
+    assert torch.all(y[0, :128] > 0)
+    assert torch.equal(y[0, 128:] > 0, torch.tensor([a % 4 == 0 for a in row[128:]]))  # drawn positives keep y
+    # the reserve never exceeds half of C, and a C that covers every anchor is left whole
+    half = losses.candidate_subset(ids, 1024, 256, torch.Generator().manual_seed(0), scores, num_negatives=500)
+    assert set(half[0, :128].tolist()) == set(ids[0, :128].tolist())
+    whole = losses.candidate_subset(ids[:, :8], 8 * 4, 64, torch.Generator().manual_seed(0), scores[:, :8], 128)
+    assert sorted(whole[0].tolist()) == list(range(32))

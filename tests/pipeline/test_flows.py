@@ -115,7 +115,7 @@ def test_scenarios_flow_generates_a_seeded_split_into_the_store(prefect_api, tmp
 
 
 @pytest.mark.slow
-def test_pretrain_flow_writes_and_registers_a_checkpoint(prefect_api, tiny_set_dir, tmp_path) -> None:
+def test_pretrain_flow_writes_and_registers_a_checkpoint_and_a_run_can_start_from_it(prefect_api, tiny_set_dir, tmp_path) -> None:
     pytest.importorskip("r2lpl.model.train")
     root = tmp_path / "store"
     # the tiny preset's training set: one generated scenario (hand-built ones have too few distinct futures)
@@ -125,6 +125,19 @@ def test_pretrain_flow_writes_and_registers_a_checkpoint(prefect_api, tiny_set_d
     stages = catalog_lib.Catalog(root).query(
         "SELECT DISTINCT stage FROM artifacts WHERE run = 'pt' ORDER BY stage").column("stage").to_pylist()
     assert stages == ["anchors", "samples", "scenarios", "train"]
+
+    # a second run starts from that checkpoint: the same bytes, its library, expert samples made
+    base = root / out["checkpoint"]["rel_path"]
+    again = flows.pretrain(run="from-base", store=str(root), preset="tiny",
+                           overrides=[f"pretrain.base_checkpoint={base}"])
+    assert (root / again["checkpoint"]["rel_path"]).read_bytes() == base.read_bytes()
+    from r2lpl.model import anchors, checkpoint
+
+    assert anchors.load_library(root / again["anchors"]["rel_path"]).id == checkpoint.load_checkpoint(base)[1].id
+    assert (root / again["samples_train"]["rel_path"]).is_file()
+    with pytest.raises(ValueError, match="pretrain.base_checkpoint: .*no such file"):
+        flows.pretrain(run="no-base", store=str(root), preset="tiny",
+                       overrides=[f"pretrain.base_checkpoint={tmp_path / 'missing.pt'}"])
 
 
 # ----------------------------------------------------------------------------- CLI
