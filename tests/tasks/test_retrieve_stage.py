@@ -93,3 +93,30 @@ def test_road_mode_is_a_config_switch(stages) -> None:
     r = config_lib.RolloutConfig()
     assert (r.controller, r.batch_size, r.write_logs) == (rollout.RolloutConfig().controller,
                                                           rollout.RolloutConfig().batch_size, False)
+
+
+def test_a_retrieved_sample_holds_the_state_the_policy_was_in_at_that_step(stages) -> None:
+    # the features of a sample are what the policy saw in the rollout: fed to the same model they
+    # give the anchor it executed there, and its ego state is the rollout's at that step
+    import torch
+
+    root, st, shards, model, (rolls, mined, rets), _ = stages
+    steps = {}
+    for r in rolls:
+        t = st.read_parquet(next(f.rel_path for f in r.files if "rollout_steps-" in f.rel_path))
+        for row in t.select(["scenario_id", "step", "ego_state", "anchor_index"]).to_pylist():
+            steps[(row["scenario_id"], row["step"])] = row
+    checked = 0
+    for res in rets:
+        s = samples.SampleSet.load(st.abspath(res.file(".npz").rel_path))
+        if not s.size:
+            continue
+        with torch.no_grad():
+            picked = model(s.features.to_torch()).argmax(1).numpy()
+        for i in range(s.size):
+            row = steps[(str(s.scenario_id[i]), int(s.step[i]))]
+            np.testing.assert_allclose(s.ego_state[i], row["ego_state"], rtol=0, atol=1e-9)
+            assert picked[i] == row["anchor_index"]
+            checked += 1
+        np.testing.assert_allclose(s.features.ego_dynamics[:, 0], s.ego_state[:, 3], atol=1e-5)  # speed [m/s]
+    assert checked > 0
