@@ -397,11 +397,8 @@ class LaneHits:
         shape, m = self.lane.shape[:-1], self.lane.shape[-1]
         lanes = self.lane.reshape(-1, m)
         inside = lanes >= 0
-        k = np.zeros(len(lanes), dtype=np.int64)  # the only (or first) hit; columns: M is small
-        count = np.zeros(len(lanes), dtype=np.int64)
-        for j in range(m - 1, -1, -1):
-            k[inside[:, j]] = j
-            count += inside[:, j]
+        k = np.argmax(inside, axis=-1)  # the only (or first) hit; 0 where none
+        count = np.count_nonzero(inside, axis=-1)
         several = np.flatnonzero(count > 1)
         if len(several):
             cost = np.abs(self.lateral.reshape(-1, m)[several])

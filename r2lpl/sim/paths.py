@@ -407,35 +407,34 @@ def corridor_leaders(path: BatchedPaths, rows: np.ndarray, s: np.ndarray, length
 
     # 2. project the candidate pairs (M,) on the followers' paths, from the chord length: one
     #    Newton step for all, the rest only for pairs that step does not already rule out
-    column = {k: v.reshape(-1) for k, v in (
-        ("x", objects.x), ("y", objects.y), ("cos", np.cos(objects.heading)), ("sin", np.sin(objects.heading)),
-        ("half_l", 0.5 * objects.length), ("half_w", 0.5 * objects.width), ("vx", objects.vx),
-        ("vy", objects.vy), ("radius", radius))}
+    # object columns are gathered for the pairs only (elementwise, so equal to computing them
+    # for all objects first): cos, sin and half extents of M pairs instead of B N objects
     po = fb[a] * nsz + n  # flat object index of each pair
 
-    def get(name: str) -> np.ndarray:
-        return np.take(column[name], po)
+    def get(field: np.ndarray) -> np.ndarray:
+        return np.take(field.reshape(-1), po)
 
-    x_o, y_o = get("x"), get("y")
+    x_o, y_o = get(objects.x), get(objects.y)
+    heading_o = get(objects.heading)
+    co, so = np.cos(heading_o), np.sin(heading_o)
+    half_l, half_w = 0.5 * get(objects.length), 0.5 * get(objects.width)
     ex, ey = x_o - start[0][a], y_o - start[1][a]
     sa = s_f[a]
     s_init = sa + np.sqrt(ex * ex + ey * ey)
     s1, lat1, c1, sn1 = path.project(row[a], x_o, y_o, s_init, 1)
-    co, so = get("cos"), get("sin")
-    across1 = get("half_l") * np.abs(so * c1 - co * sn1) + get("half_w") * np.abs(co * c1 + so * sn1)
-    r_o = get("radius")
+    across1 = half_l * np.abs(so * c1 - co * sn1) + half_w * np.abs(co * c1 + so * sn1)
+    r_o = get(radius)
     # lat1 and across1 are taken at the start point; their error is below the step size there
     slack = NEWTON_TOLERANCE_M + 2.0 * np.abs(s1 - s_init)
     maybe = np.flatnonzero((np.abs(lat1) - across1 < half_width[a] + slack)
                            & (s1 + r_o > sa - slack) & (s1 - r_o < sa + ahead[a] + slack))
-    a, n, po, sa, s1 = (np.take(v, maybe) for v in (a, n, po, sa, s1))
-    s_o, lateral, c, sn = path.project(row[a], get("x"), get("y"), s1, NEWTON_ITERATIONS - 1)
+    a, n, po, sa, s1, x_o, y_o, co, so, half_l, half_w = (
+        np.take(v, maybe) for v in (a, n, po, sa, s1, x_o, y_o, co, so, half_l, half_w))
+    s_o, lateral, c, sn = path.project(row[a], x_o, y_o, s1, NEWTON_ITERATIONS - 1)
 
     # 3. boxes overlapping the corridor ahead of the follower's centre; gap bumper to bumper
-    co, so = get("cos"), get("sin")
     cos_d = np.abs(co * c + so * sn)  # object heading relative to the path tangent
     sin_d = np.abs(so * c - co * sn)
-    half_l, half_w = get("half_l"), get("half_w")
     along_extent = half_l * cos_d + half_w * sin_d
     across_extent = half_l * sin_d + half_w * cos_d
     on = ((s_o > sa) & (s_o >= 0.0) & (s_o <= length_path[a] + along_extent)
@@ -450,7 +449,7 @@ def corridor_leaders(path: BatchedPaths, rows: np.ndarray, s: np.ndarray, length
     dest = idx[a[win]]
     leaders.gap_m.reshape(-1)[dest] = gap[win]
     po = po[win]
-    speed = np.take(column["vx"], po) * c[win] + np.take(column["vy"], po) * sn[win]
+    speed = get(objects.vx) * c[win] + get(objects.vy) * sn[win]
     leaders.speed_mps.reshape(-1)[dest] = speed
     leaders.index.reshape(-1)[dest] = n[win]
     return leaders
@@ -470,10 +469,27 @@ def red_light_gap(path: BatchedPaths, rows: np.ndarray, s: np.ndarray, front_m: 
     light_index (B, F, C) from `stop_light_index`; light_states (B, K) TrafficLight codes now.
     A stop counts while the follower's centre s is before it.
     """
+    return gap_to_stops(red_stops(path, rows, light_index, light_states), s, front_m)
+
+
+def red_stops(path: BatchedPaths, rows: np.ndarray, light_index: np.ndarray, light_states: np.ndarray
+              ) -> np.ndarray:
+    """(B, F, C) arc [m] of every connector start on path rows (B, F) whose light is RED; NaN others.
+
+    Fixed while the lights are (`gap_to_stops` then answers every step of a rollout).
+    """
     state = light_states[np.arange(rows.shape[0])[:, None, None], np.maximum(light_index, 0)]
-    stop_s = path.stop_s_m[rows]
-    red = (light_index >= 0) & (state == types.TrafficLight.RED) & (stop_s > s[..., None])
-    gap = np.where(red, stop_s - (s + front_m)[..., None], np.inf)
+    red = (light_index >= 0) & (state == types.TrafficLight.RED)
+    return np.where(red, path.stop_s_m[rows], np.nan)
+
+
+def gap_to_stops(stop_s_m: np.ndarray, s: np.ndarray, front_m: np.ndarray) -> np.ndarray:
+    """Gap [m] (B, F) from the front bumper to the nearest stop (B, F, C) (NaN none) ahead of the
+    centre s (B, F); inf where there is none."""
+    ahead = stop_s_m > s[..., None]  # NaN fails
+    if not ahead.any():  # no red light ahead anywhere (the usual case)
+        return np.full(ahead.shape[:-1], np.inf)
+    gap = np.where(ahead, stop_s_m - (s + front_m)[..., None], np.inf)
     return gap.min(axis=-1, initial=np.inf)
 
 

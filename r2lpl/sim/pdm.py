@@ -157,23 +157,29 @@ def idm_rollout(path: paths_lib.BatchedPaths, rows: np.ndarray, s: np.ndarray, v
     shape = rows.shape
     front = np.full(shape, 0.5 * types.EGO.length_m)  # [m] centre to front bumper
     size = np.full(shape, types.EGO.length_m), np.full(shape, types.EGO.width_m)
+    searched, itself = np.ones(shape, bool), np.zeros(shape, np.int64)  # every follower; the ego's slot
     out_s, out_v = np.empty(shape + (num_steps,)), np.empty(shape + (num_steps,))
     end = path.length_m[rows]
+    # fixed over the rollout: the target speed at every path point, the red connector starts
+    limit_target = idm_lib.target_speed(path.speed_limit_mps, cfg.idm)  # (A, P) [m/s]
+    red_stops = paths_lib.red_stops(path, rows, light_index, light_states)  # (B, F, C) [m]
     for k in range(num_steps):
         step = first_step + k
+        s_front = s + front  # [m] arc of the front bumper
         if k % update_steps == 0:
             # leaders at the end of this step, as arcs of their rear [m]; held until the next update
             objects = forecasts.map(lambda a: a[..., step])
             lead = paths_lib.corridor_leaders(path, rows, s, *size, idm_lib.lookahead_distance(v, cfg.idm),
-                                              np.ones(shape, bool), objects, exclude=np.zeros(shape, np.int64))
-            lead_at, lead_speed = s + front + lead.gap_m, lead.speed_mps
-            red = paths_lib.red_light_gap(path, rows, s, front, light_index, light_states)
-            stop_at = s + front + np.minimum(red, paths_lib.path_end_gap(path, rows, s, front))
+                                              searched, objects, exclude=itself)
+            lead_at, lead_speed = s_front + lead.gap_m, lead.speed_mps
+            lead_step = np.maximum(lead_speed, 0.0) * dt  # [m] the leader's move per step
+            red = paths_lib.gap_to_stops(red_stops, s, front)
+            stop_at = s_front + np.minimum(red, end - s_front)  # `paths.path_end_gap`
         else:
-            lead_at = lead_at + np.maximum(lead_speed, 0.0) * dt
+            lead_at = lead_at + lead_step
         by_object = lead_at < stop_at
-        gap = np.where(by_object, lead_at, stop_at) - (s + front)
-        v0 = fraction * idm_lib.target_speed(path.value_at(path.speed_limit_mps, rows, s), cfg.idm)
+        gap = np.where(by_object, lead_at, stop_at) - s_front
+        v0 = fraction * path.value_at(limit_target, rows, s)
         accel = idm_lib.idm_acceleration(v, gap, np.where(by_object, lead_speed, 0.0), v0, cfg.idm)
         s, v = idm_lib.longitudinal_step(s, v, accel, dt, cfg.idm)
         np.minimum(s, end, out=s)
