@@ -102,9 +102,10 @@ class PretrainConfig(_Section):
     scenarios: ScenariosConfig = ScenariosConfig(split="synth-train", num=4)
     val_fraction: float = pydantic.Field(0.1, ge=0.0, lt=1.0)
     stride_steps: int = pydantic.Field(5, ge=1)  # expert samples every this many steps
-    epochs: int = pydantic.Field(10, ge=1)
+    # None: the planner preset's schedule (model.train.PRESET_OVERRIDES, as `r2lpl pretrain`)
+    epochs: Optional[int] = pydantic.Field(None, ge=1)
     batch_size: int = pydantic.Field(64, ge=1)
-    learning_rate: float = pydantic.Field(3e-4, gt=0.0)
+    learning_rate: Optional[float] = pydantic.Field(None, gt=0.0)
     # expert-state targets (METHOD.md §3, model.targets.TargetConfig.strategy); the default and
     # the measurement behind it: model.targets.PRETRAIN_STRATEGY
     target_strategy: Literal["scorer", "distance"] = targets_lib.PRETRAIN_STRATEGY

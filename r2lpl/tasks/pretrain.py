@@ -142,16 +142,13 @@ def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, ancho
 
 
 def train_config(cfg: "config_lib.PretrainConfig") -> Any:
-    """model.train.TrainConfig from the section: its named fields where TrainConfig has them,
-    then ``train:`` passed through (an unknown field there is refused by TrainConfig)."""
+    """model.train.TrainConfig from the section: the planner preset's schedule
+    (`train.preset_train_config`, as `r2lpl pretrain --preset`), the section's named fields where
+    given, then ``train:`` passed through (an unknown field there is refused by TrainConfig)."""
     from r2lpl.model import train
 
-    names = (set(getattr(train.TrainConfig, "model_fields", {}))
-             or {f.name for f in dataclasses.fields(train.TrainConfig)})
-    ours = {ours_name: getattr(cfg, k) for k, ours_name in (("epochs", "epochs"), ("batch_size", "batch_size"),
-                                                           ("learning_rate", "lr"), ("seed", "seed"))
-            if ours_name in names}
-    return train.TrainConfig(**{**ours, **cfg.train})
+    ours = {"epochs": cfg.epochs, "batch_size": cfg.batch_size, "lr": cfg.learning_rate, "seed": cfg.seed}
+    return train.preset_train_config(cfg.preset, **{**ours, **cfg.train})
 
 
 def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_train: common.ArtifactRef,

@@ -42,6 +42,20 @@ def test_presets_resolve_and_overrides_win(tmp_path) -> None:
     assert config_lib.load_config(j).runner.dask_address == "tcp://127.0.0.1:8786"
 
 
+def test_pipeline_pretraining_follows_the_planner_presets_schedule_unless_told() -> None:
+    # one recipe: `r2lpl pretrain --preset cpu` and the pipeline's pretrain stage share the lr and
+    # warm-up of model.train.PRESET_OVERRIDES; the section's own fields still win where given
+    from r2lpl.model import train
+    from r2lpl.tasks import pretrain
+
+    cpu = config_lib.load_config(preset="cpu").pretrain
+    assert pretrain.train_config(cpu) == train.preset_train_config("cpu", epochs=10, batch_size=64, seed=0)
+    told = config_lib.load_config(preset="cpu", overrides=["pretrain.learning_rate=0.001",
+                                                           "pretrain.train={warmup_steps: 5}"]).pretrain
+    got = pretrain.train_config(told)
+    assert (got.lr, got.warmup_steps, got.epochs) == (0.001, 5, 10)
+
+
 @pytest.mark.parametrize("text, field", [("evaluate:\n  shards: 0\n", "evaluate.shards"),
                                          ("evaluate:\n  shardz: 2\n", "evaluate.shardz"),
                                          ("runner:\n  task_runner: gpu\n", "runner.task_runner"),
