@@ -342,8 +342,8 @@ VARIANT_VALUES: dict[str, dict[str, Any]] = {
     "r2lpl-no-expert": {"retrieve": {"mode": "r2"}, "lpl": {"use_expert_mix": False}},
     "r2-sft": {"retrieve": {"mode": "r2"}, "lpl": _NO_LPL},  # R² targets only: no memory, no DER, no expert mix
     "road-sft": {"retrieve": {"mode": "road"}, "lpl": _NO_LPL},  # the log re-anchored at rollout states
-    # expert-log SFT: one round of fine-tuning on expert states only (the rollout still runs: its
-    # round-1 NR scores are pi_0's). The expert samples are the run's pretraining samples.
+    # expert-log SFT: one round of fine-tuning on the expert states of the rounds' own scenario
+    # set only (stage `expert-samples`; the rollout still runs, its mined frames go unused)
     "expert-sft": {"lpl": {"expert_only": True}, "rocl": {"rounds": 1}},
 }
 

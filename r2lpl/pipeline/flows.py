@@ -141,7 +141,8 @@ class RoundInputs(pydantic.BaseModel):
     round: int
     checkpoint: common.ArtifactRef
     memory: Optional[common.StageResult]
-    expert: Optional[common.ArtifactRef]
+    expert: Optional[common.ArtifactRef]  # the pretraining samples (the expert mix's D_E)
+    anchors: Optional[common.ArtifactRef] = None  # the run's anchor library
 
 
 class RoundRef(pydantic.BaseModel):
@@ -190,7 +191,9 @@ def round_inputs_task(root: str, run: str, round_: int) -> Optional[RoundInputs]
         raise RuntimeError(f"run {run!r}: round {prev} has no memory in the catalog; re-run round {prev}")
     samples = find_stage(root, run, BASE_ROUND, "samples")
     expert = next((f for f in (samples.files if samples else ()) if f.rel_path.endswith("samples-train.npz")), None)
-    return RoundInputs(round=round_, checkpoint=trained.file("/checkpoint.pt"), memory=memory, expert=expert)
+    anchors = find_stage(root, run, BASE_ROUND, "anchors")
+    return RoundInputs(round=round_, checkpoint=trained.file("/checkpoint.pt"), memory=memory, expert=expert,
+                       anchors=anchors.file("/anchors.npz") if anchors else None)
 
 
 def _policy(root: str, checkpoint: common.ArtifactRef) -> str:
@@ -261,10 +264,12 @@ def rocl_round_stages(root: str, run: str, round_: int, cfg: config_lib.RunConfi
                                                checkpoint=unmapped(inputs.checkpoint),
                                                cfg_section=unmapped(cfg.retrieve)),
         [f"retrieve shard {s.index + 1} of {s.count}" for s in shards], f"round {round_} retrieve shards")
-    # 4. train pi_{r+1} on D_r, replaying M_r (and mixing in expert samples)
+    # 4. train pi_{r+1} on D_r, replaying M_r (and mixing in expert samples); expert-log SFT
+    #    trains on the expert states of the rounds' own set instead (METHOD.md §7)
     samples = [f for t in targets for f in t.files if f.rel_path.endswith(".npz")]
-    trained = train_tasks.train_task(root, run, round_, inputs.checkpoint, samples, inputs.memory, inputs.expert,
-                                     cfg.lpl)
+    expert = (pretrain_tasks.set_samples_task(root, run, round_, scen, inputs.anchors, cfg.pretrain)
+              if cfg.lpl.expert_only else inputs.expert)
+    trained = train_tasks.train_task(root, run, round_, inputs.checkpoint, samples, inputs.memory, expert, cfg.lpl)
     # 5. memory update: M_{r+1} from M_r and D_r by priority, bucket-balanced
     memory = memory_tasks.memory_update_task(root, run, round_, inputs.memory, targets, trained,
                                              cfg.memory)

@@ -141,6 +141,32 @@ def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, ancho
     return res.file("/samples-train.npz"), (val[0] if val else None)
 
 
+def make_set_samples(root: str, run: str, round_: int, scen: scenarios_task.ScenarioSetRef,
+                     anchors_ref: common.ArtifactRef, cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
+    """Expert-state samples of a whole scenario set (no hold-out), made as pretraining makes them:
+    ``round=<r>/expert-samples/samples-<set>.npz``. Expert-log SFT (METHOD.md §7) fine-tunes on
+    the benchmark scenarios' expert states: the rounds' own set."""
+    from r2lpl.model import anchors, samples, targets
+
+    st, cat = common.open_store(root)
+
+    def compute(key: str) -> list[common.ArtifactRef]:
+        library = anchors.load_library(st.abspath(anchors_ref.rel_path))
+        part = samples.expert_samples(scenarios_task.load_set(root, scen), library,
+                                      planner_config(cfg.preset, library).features,
+                                      targets.TargetConfig(strategy=cfg.target_strategy),
+                                      stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers)
+        rel = st.artifact_path(run, round_, "expert-samples", "samples", shard=scen.name, ext="npz")
+        part.save(st.abspath(rel))  # atomic
+        return [common.register(cat, run=run, round_=round_, stage="expert-samples", shard=scen.name,
+                                name="samples", file=common.file_of(st, rel, len(part)), key=key, fmt="npz")]
+
+    res = common.run_stage(root, run=run, round_=round_, stage="expert-samples",
+                           section=_section(cfg, "preset", "stride_steps", "target_strategy"),
+                           inputs=[scen.sha256, anchors_ref.sha256], compute=compute)
+    return res.files[0]
+
+
 def train_config(cfg: "config_lib.PretrainConfig") -> Any:
     """model.train.TrainConfig from the section: the planner preset's schedule
     (`train.preset_train_config`, as `r2lpl pretrain --preset`), the section's named fields where
@@ -206,6 +232,13 @@ def samples_task(root: str, run: str, scen: scenarios_task.ScenarioSetRef, ancho
                  cfg: "config_lib.PretrainConfig") -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
     """Expert-state samples (train, val)."""
     return make_samples(root, run, scen, anchors_ref, cfg)
+
+
+@task(name="set-expert-samples", cache_policy=NO_CACHE)
+def set_samples_task(root: str, run: str, round_: int, scen: scenarios_task.ScenarioSetRef,
+                     anchors_ref: common.ArtifactRef, cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
+    """Expert-state samples of the rounds' own scenario set (expert-log SFT)."""
+    return make_set_samples(root, run, round_, scen, anchors_ref, cfg)
 
 
 @task(name="pretrain", cache_policy=NO_CACHE)

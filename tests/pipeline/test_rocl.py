@@ -132,3 +132,23 @@ def test_variants_are_configs_of_the_same_flow(variant, lpl, mode) -> None:
                                                             "rocl.rounds=3"]).lpl.use_der
     with pytest.raises(config_lib.ConfigError, match="rocl.variant"):
         config_lib.load_config(preset="tiny", overrides=["rocl.variant=r3"])
+
+
+def test_expert_log_sft_fine_tunes_on_the_expert_states_of_the_rounds_own_set(prefect_api, tmp_path) -> None:
+    # METHOD.md §7: the benchmark scenarios' expert states, not the pretraining pool's
+    from r2lpl.model import samples
+    from r2lpl.sim import format as fmt
+
+    out = flows.rocl_loop(run="sft", store=str(tmp_path), preset="tiny", rounds=1,
+                          overrides=overrides("rocl.variant=expert-sft", "rocl.evaluate_base=false"))
+    assert out["rounds"]["1"]["statuses"]["train"] == "completed"
+    cat = catalog_lib.Catalog(tmp_path)
+    rounds_set = {s.scenario_id for s in fmt.read_scenario_set(
+        tmp_path / "sft" / "round=0" / "scenarios" / SET)[0].scenarios}
+    (path,) = [tmp_path / p for p in cat.query(
+        "SELECT path FROM artifacts WHERE run = 'sft' AND stage = 'expert-samples'").column(0).to_pylist()]
+    made = samples.SampleSet.load(path)
+    assert made.size and set(made.scenario_id.tolist()) == rounds_set
+    used = cat.query("SELECT DISTINCT source, split_part(sample_id, '/', 2) AS scenario FROM sample_losses "
+                     "WHERE run = 'sft' AND round = 1").to_pylist()
+    assert {u["source"] for u in used} == {"expert"} and {u["scenario"] for u in used} <= rounds_set
