@@ -7,6 +7,9 @@ Thin wrappers over the model package (issue 4), each a resumable stage of round 
    (``pretrain/samples-train.npz``, ``samples-val.npz``; model.samples.expert_samples,
    held-out scenarios by model.train.split_holdout);
 3. `train_planner`: model.train.pretrain → ``train/checkpoint.pt`` (model.checkpoint format).
+With ``base_checkpoint`` set, steps 1 and 3 take that checkpoint's library and weights instead.
+Outside round 0, `make_set_samples` makes the expert-state samples of a whole set (expert-log
+SFT trains on the rounds' own set: ``round=<r>/expert-samples/``).
 """
 
 from __future__ import annotations
