@@ -174,7 +174,7 @@ def idm_rollout(path: paths_lib.BatchedPaths, rows: np.ndarray, s: np.ndarray, v
             lead_at, lead_speed = s_front + lead.gap_m, lead.speed_mps
             lead_step = np.maximum(lead_speed, 0.0) * dt  # [m] the leader's move per step
             red = paths_lib.gap_to_stops(red_stops, s, front)
-            stop_at = s_front + np.minimum(red, end - s_front)  # `paths.path_end_gap`
+            stop_at = s_front + np.minimum(red, paths_lib.path_end_gap(path, rows, s, front))
         else:
             lead_at = lead_at + lead_step
         by_object = lead_at < stop_at

@@ -114,23 +114,30 @@ def holdout_every(val_fraction: float) -> int:
     return max(2, int(round(1.0 / val_fraction))) if val_fraction > 0 else 10**9
 
 
+def expert_samples_of(scenario_set, library, cfg: "config_lib.PretrainConfig"):
+    """Expert-state samples of a ScenarioSet with the section's stride and target strategy and the
+    preset's features (what both the pretraining samples and expert-log SFT's are made with)."""
+    from r2lpl.model import samples, targets
+
+    return samples.expert_samples(scenario_set, library, planner_config(cfg.preset, library).features,
+                                  targets.TargetConfig(strategy=cfg.target_strategy),
+                                  stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers)
+
+
 def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, anchors_ref: common.ArtifactRef,
                  cfg: "config_lib.PretrainConfig") -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
-    from r2lpl.model import anchors, samples, targets, train
+    from r2lpl.model import anchors, train
 
     st, cat = common.open_store(root)
 
     def compute(key: str) -> list[common.ArtifactRef]:
         train_set, val_set = train.split_holdout(scenarios_task.load_set(root, scen), holdout_every(cfg.val_fraction))
         library = anchors.load_library(st.abspath(anchors_ref.rel_path))
-        feature_cfg = planner_config(cfg.preset, library).features
         out = []
         for part_name, part_set in (("train", train_set), ("val", val_set)):
             if not len(part_set):  # a one-scenario set holds nothing out: no validation samples
                 continue
-            part = samples.expert_samples(part_set, library, feature_cfg,
-                                          targets.TargetConfig(strategy=cfg.target_strategy),
-                                          stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers)
+            part = expert_samples_of(part_set, library, cfg)
             rel = st.artifact_path(run, ROUND, "pretrain", "samples", shard=part_name, ext="npz")
             part.save(st.abspath(rel))  # atomic
             out.append(common.register(cat, run=run, round_=ROUND, stage="samples", shard=part_name, name="samples",
@@ -149,16 +156,13 @@ def make_set_samples(root: str, run: str, round_: int, scen: scenarios_task.Scen
     """Expert-state samples of a whole scenario set (no hold-out), made as pretraining makes them:
     ``round=<r>/expert-samples/samples-<set>.npz``. Expert-log SFT (METHOD.md §7) fine-tunes on
     the benchmark scenarios' expert states: the rounds' own set."""
-    from r2lpl.model import anchors, samples, targets
+    from r2lpl.model import anchors
 
     st, cat = common.open_store(root)
 
     def compute(key: str) -> list[common.ArtifactRef]:
         library = anchors.load_library(st.abspath(anchors_ref.rel_path))
-        part = samples.expert_samples(scenarios_task.load_set(root, scen), library,
-                                      planner_config(cfg.preset, library).features,
-                                      targets.TargetConfig(strategy=cfg.target_strategy),
-                                      stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers)
+        part = expert_samples_of(scenarios_task.load_set(root, scen), library, cfg)
         rel = st.artifact_path(run, round_, "expert-samples", "samples", shard=scen.name, ext="npz")
         part.save(st.abspath(rel))  # atomic
         return [common.register(cat, run=run, round_=round_, stage="expert-samples", shard=scen.name,
@@ -188,8 +192,6 @@ def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_
     log = common.logger()
 
     def compute(key: str) -> list[common.ArtifactRef]:
-        library = anchors.load_library(st.abspath(anchors_ref.rel_path))
-        planner_cfg = planner_config(cfg.preset, library)
         rel = st.artifact_path(run, ROUND, "train", "checkpoint", ext="pt")
         if cfg.base_checkpoint:  # the given base, copied in whole (atomic)
             base_model(cfg)
@@ -197,6 +199,8 @@ def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_
             copied = st.write_with(rel, lambda tmp: shutil.copyfile(cfg.base_checkpoint, tmp))
             return [common.register(cat, run=run, round_=ROUND, stage="train", shard=None, name="checkpoint",
                                     file=copied, key=key, fmt="pt")]
+        library = anchors.load_library(st.abspath(anchors_ref.rel_path))
+        planner_cfg = planner_config(cfg.preset, library)
         work = pathlib.Path(st.abspath(rel)).with_name(f".pretrain-{key[:12]}")
         shutil.rmtree(work, ignore_errors=True)
         result = train.pretrain(samples.SampleSet.load(st.abspath(samples_train.rel_path)),
