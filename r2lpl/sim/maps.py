@@ -17,7 +17,7 @@ import scipy.spatial
 import shapely
 from PIL import Image, ImageDraw
 
-from r2lpl.sim import types
+from r2lpl.sim import kernels, types
 
 DEFAULT_LANE_WIDTH_M = 3.5
 SDF_MARGIN_M = 30.0  # raster extends this far beyond the drivable surface
@@ -395,28 +395,15 @@ class LaneHits:
         """(lane, s, lane heading) of the best hit per point, as `RoadMap.assign_lanes` ranks them:
         the smallest |lateral| + 10 |heading difference|; only points in several lanes are ranked."""
         shape, m = self.lane.shape[:-1], self.lane.shape[-1]
-        lanes = self.lane.reshape(-1, m)
-        inside = lanes >= 0
-        k = np.argmax(inside, axis=-1)  # the only (or first) hit; 0 where none
-        count = np.count_nonzero(inside, axis=-1)
-        several = np.flatnonzero(count > 1)
-        if len(several):
-            cost = np.abs(self.lateral.reshape(-1, m)[several])
-            if heading is not None:
-                h = np.broadcast_to(np.asarray(heading, dtype=self.heading.dtype), shape).reshape(-1)[several]
-                dh = self.heading.reshape(-1, m)[several] - h[:, None]
-                dh -= (2 * np.pi) * np.round(dh / (2 * np.pi))  # wrapped to [-pi, pi]
-                cost += 10.0 * np.abs(dh)
-            cost[~inside[several]] = np.inf
-            k[several] = np.argmin(cost, axis=-1)
-        flat = np.arange(len(k)) * m + k
-        lane = lanes.reshape(-1)[flat]
-        missing = lane < 0
-        s = self.s.reshape(-1)[flat].astype(np.float64)
-        h = self.heading.reshape(-1)[flat].astype(np.float64)
-        s[missing] = np.nan
-        h[missing] = np.nan
-        return lane.reshape(shape), s.reshape(shape), h.reshape(shape)
+        num = int(np.prod(shape))
+        flat = lambda a: np.ascontiguousarray(a).reshape(num, m)  # noqa: E731
+        use_heading = heading is not None
+        h = (np.broadcast_to(np.asarray(heading, dtype=self.heading.dtype), shape).reshape(-1) if use_heading
+             else np.zeros(0, self.heading.dtype))
+        lane, s, lane_heading = np.empty(num, np.int64), np.empty(num), np.empty(num)
+        kernels.best_hits(flat(self.lane), flat(self.s), flat(self.lateral), flat(self.heading),
+                          np.ascontiguousarray(h), use_heading, lane, s, lane_heading)
+        return lane.reshape(shape), s.reshape(shape), lane_heading.reshape(shape)
 
 
 class MetricLaneGrid:
@@ -482,43 +469,20 @@ class MetricLaneGrid:
     def hits(self, xy: np.ndarray, lanes_only: bool = False) -> LaneHits:
         """Every lane whose surface contains each point of (..., 2); arrays (..., M).
 
-        Points are processed in groups of equal candidate count (most cells list one or two
-        segments, a few many), so the work follows the real counts, not the widest cell.
-        With ``lanes_only`` only ``lane`` is filled (s, lateral, heading are None).
+        Each point tests the segments its cell lists (`kernels.lane_hits`: most cells list one or
+        two, a few many), so the work follows the real counts, not the widest cell. With ``lanes_only`` only ``lane`` is filled (s, lateral, heading are None).
         """
         pts = np.asarray(xy, dtype=np.float64)
         shape = pts.shape[:-1]
         local = (pts.reshape(-1, 2) - self.origin).astype(np.float32)
-        cell = np.floor(local / self.cell_m).astype(np.int64)
-        ok = (cell[:, 0] >= 0) & (cell[:, 1] >= 0) & (cell[:, 0] < self.shape[0]) & (cell[:, 1] < self.shape[1])
-        cid = np.where(ok, cell[:, 0] * self.shape[1] + cell[:, 1], 0)
-        count = np.where(ok, self.cell_count[cid], 0)
         m = self.cell_table.shape[1]
-        lane = np.full((len(cid), m), NO_LANE, dtype=np.int64)
-        outs = None if lanes_only else [np.zeros((len(cid), m), np.float32) for _ in range(3)]
-        order = np.argsort(count, kind="stable")
-        bounds = np.searchsorted(count[order], np.arange(1, m + 2))
-        for w in range(1, m + 1):
-            rows = order[bounds[w - 1]:bounds[w]]
-            if len(rows) == 0:
-                continue
-            seg = self.cell_table[cid[rows], :w]  # (R, w)
-            # one gather, field-major (F, R, w); the membership test needs only the first 8 fields
-            g = self.table[:_F["s0"] if lanes_only else len(_SEG_FIELDS), seg]
-            p = local[rows]
-            rx = p[:, None, 0] - g[_F["sx"]]
-            ry = p[:, None, 1] - g[_F["sy"]]
-            along = rx * g[_F["dx"]] + ry * g[_F["dy"]]
-            lat = ry * g[_F["dx"]] - rx * g[_F["dy"]]
-            inside = (along >= g[_F["lo"]]) & (along <= g[_F["hi"]])
-            inside &= (lat <= g[_F["left"]]) & (-lat <= g[_F["right"]])
-            lane[rows, :w] = np.where(inside, self.seg_lane[seg], NO_LANE)
-            if outs is not None:
-                outs[0][rows, :w] = g[_F["s0"]] + np.clip(along, 0.0, g[_F["len"]])
-                outs[1][rows, :w] = lat
-                outs[2][rows, :w] = g[_F["heading"]]
+        lane = np.full((len(local), m), NO_LANE, dtype=np.int64)
+        size = (0, m) if lanes_only else (len(local), m)
+        outs = [np.zeros(size, np.float32) for _ in range(3)]
+        kernels.lane_hits(local, np.float32(self.cell_m), self.shape[0], self.shape[1], self.cell_table,
+                          self.cell_count, self.table, self.seg_lane, NO_LANE, not lanes_only, lane, *outs)
         lane = lane.reshape(shape + (m,))
-        if outs is None:
+        if lanes_only:
             return LaneHits(lane, None, None, None)
         return LaneHits(lane, *(o.reshape(shape + (m,)) for o in outs))
 

@@ -25,6 +25,7 @@ import dataclasses
 
 import numpy as np
 
+from r2lpl.sim import kernels
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import types
 
@@ -103,37 +104,23 @@ class BatchedPaths:
         of the squared distance (exact on a circle), so it converges quadratically on bends too;
         points stop stepping once a step is below PROJECTION_TOLERANCE_M. Returns arc length s
         [m] (unclipped: < 0 before the start, > length_m past the end), signed lateral offset [m]
-        (left +) and the unit tangent (cos, sin), all three at the nearest point of the last step.
+        (left +) and the unit tangent (cos, sin), all three at the nearest point of the last step
+        (`kernels.newton_point`).
         """
-        inv = 1.0 / self.spacing_m
-        px, py, pc, ps = (f.reshape(-1) for f in self.frame)
-        s = lateral = c = sn = np.asarray(s_init, dtype=np.float64)  # replaced by the first step
-        todo = None  # all points, then those still moving (indices)
-        last = np.rint(self.length_m[rows] * inv).astype(np.int64)
-        base, xs, ys, st = rows * self.num_points, x, y, s
-        for it in range(iterations):
-            i = st * inv + 0.5  # nearest point: floor(u + 0.5), clamped to the path
-            np.maximum(i, 0.0, out=i)
-            i = np.minimum(i.astype(np.int64), last)
-            k = base + i
-            dx, dy = xs - np.take(px, k), ys - np.take(py, k)
-            ci, si = np.take(pc, k), np.take(ps, k)
-            along, lat = dx * ci + dy * si, dy * ci - dx * si
-            # curvature [1/m] from the next point's tangent (0 at the row's last point)
-            k1 = base + np.minimum(i + 1, last)
-            curvature = (ci * np.take(ps, k1) - si * np.take(pc, k1)) * inv
-            new = i * self.spacing_m + along / np.maximum(1.0 - curvature * lat, MIN_NEWTON_SCALE)
-            if todo is None:
-                s, lateral, c, sn = new, lat, ci, si
-            else:
-                s[todo], lateral[todo], c[todo], sn[todo] = new, lat, ci, si
-            moving = np.flatnonzero(np.abs(new - st) > PROJECTION_TOLERANCE_M)
-            if it == iterations - 1 or len(moving) == 0:
-                break
-            todo = moving if todo is None else todo[moving]
-            base, last, xs, ys = (np.take(v, moving) for v in (base, last, xs, ys))
-            st = np.take(new, moving)
-        return s, lateral, c, sn
+        rows = np.ascontiguousarray(rows, dtype=np.int64).reshape(-1)
+        f64 = lambda v: np.ascontiguousarray(np.broadcast_to(v, rows.shape), dtype=np.float64)  # noqa: E731
+        return kernels.project_points(*self._flat_frame(), self.num_points, rows, self.last_point[rows], f64(x),
+                                      f64(y), f64(s_init), int(iterations), 1.0 / self.spacing_m, self.spacing_m,
+                                      PROJECTION_TOLERANCE_M, MIN_NEWTON_SCALE)
+
+    def _flat_frame(self) -> tuple[np.ndarray, ...]:
+        """x, y, cos, sin of every point, each flat (A P,) (row-major)."""
+        return tuple(np.ascontiguousarray(f).reshape(-1) for f in self.frame)
+
+    @property
+    def last_point(self) -> np.ndarray:
+        """(A,) index of each row's last real point."""
+        return np.rint(self.length_m * (1.0 / self.spacing_m)).astype(np.int64)
 
 
 # ----------------------------------------------------------------------------- building
@@ -359,99 +346,18 @@ def corridor_leaders(path: BatchedPaths, rows: np.ndarray, s: np.ndarray, length
     """
     (bsz, fsz), nsz = rows.shape, objects.shape[-1]
     leaders = Leaders(np.full((bsz, fsz), np.inf), np.zeros((bsz, fsz)), np.full((bsz, fsz), -1))
-    # Array ops below favour flatnonzero / compress / take: much cheaper here than 2-D nonzero,
-    # boolean indexing and fancy indexing.
     idx = np.flatnonzero(valid)  # followers searched, compacted to (A,)
-    if len(idx) == 0:
+    if len(idx) == 0 or nsz == 0:
         return leaders
-    fb = idx // fsz
-    row, s_f = np.take(rows, idx), np.take(s, idx)
-    ahead, half_width = np.take(lookahead_m, idx), 0.5 * np.take(width_m, idx)
-    length_path = path.length_m[row]
-
-    # 1. prefilter (A, N): the corridor's centreline lies in the ellipse with foci at its ends and
-    #    major axis its arc length R, so within sqrt(R^2 - chord^2) / 2 of the chord segment
-    arc = np.minimum(ahead, np.maximum(length_path - s_f, 0.0))
-    start, end = path.frame_at(row, s_f), path.frame_at(row, s_f + arc)  # (4, A)
-    ux, uy = end[0] - start[0], end[1] - start[1]
-    chord = np.sqrt(ux * ux + uy * uy)
-    ux, uy = ux / np.maximum(chord, 1e-9), uy / np.maximum(chord, 1e-9)
-    bulge = 0.5 * np.sqrt(np.maximum(arc * arc - chord * chord, 0.0))
-    radius = 0.5 * np.sqrt(objects.length ** 2 + objects.width ** 2)  # (B, N)
-    # float32 relative to a per-scenario origin: exact enough for a test with a margin
-    f32 = np.float32
-    origin = np.stack([objects.x[:, 0], objects.y[:, 0]])  # (2, B)
-    ox = np.where(objects.valid, objects.x - origin[0][:, None], np.nan).astype(f32)  # NaN fails
-    oy = (objects.y - origin[1][:, None]).astype(f32)
-    dx = ox[fb] - (start[0] - origin[0][fb]).astype(f32)[:, None]  # (A, N)
-    dy = oy[fb] - (start[1] - origin[1][fb]).astype(f32)[:, None]
-    ux32, uy32 = ux.astype(f32)[:, None], uy.astype(f32)[:, None]
-    along = dx * ux32
-    along += dy * uy32
-    np.maximum(along, f32(0.0), out=along)
-    np.minimum(along, chord.astype(f32)[:, None], out=along)
-    dx -= along * ux32
-    dy -= along * uy32
-    dx *= dx
-    dx += dy * dy
-    reach = radius.astype(f32)[fb]
-    reach += (bulge + half_width + PREFILTER_MARGIN_M).astype(f32)[:, None]
-    reach *= reach
-    pair = np.flatnonzero(dx < reach)
-    a, n = np.divmod(pair, nsz)
-    if exclude is not None:
-        keep = n != np.take(exclude, idx)[a]
-        a, n = np.compress(keep, a), np.compress(keep, n)
-    if len(a) == 0:
-        return leaders
-
-    # 2. project the candidate pairs (M,) on the followers' paths, from the chord length: one
-    #    Newton step for all, the rest only for pairs that step does not already rule out
-    # object columns are gathered for the pairs only (elementwise, so equal to computing them
-    # for all objects first): cos, sin and half extents of M pairs instead of B N objects
-    po = fb[a] * nsz + n  # flat object index of each pair
-
-    def get(field: np.ndarray) -> np.ndarray:
-        return np.take(field.reshape(-1), po)
-
-    x_o, y_o = get(objects.x), get(objects.y)
-    heading_o = get(objects.heading)
-    co, so = np.cos(heading_o), np.sin(heading_o)
-    half_l, half_w = 0.5 * get(objects.length), 0.5 * get(objects.width)
-    ex, ey = x_o - start[0][a], y_o - start[1][a]
-    sa = s_f[a]
-    s_init = sa + np.sqrt(ex * ex + ey * ey)
-    s1, lat1, c1, sn1 = path.project(row[a], x_o, y_o, s_init, 1)
-    across1 = half_l * np.abs(so * c1 - co * sn1) + half_w * np.abs(co * c1 + so * sn1)
-    r_o = get(radius)
-    # lat1 and across1 are taken at the start point; their error is below the step size there
-    slack = NEWTON_TOLERANCE_M + 2.0 * np.abs(s1 - s_init)
-    maybe = np.flatnonzero((np.abs(lat1) - across1 < half_width[a] + slack)
-                           & (s1 + r_o > sa - slack) & (s1 - r_o < sa + ahead[a] + slack))
-    a, n, po, sa, s1, x_o, y_o, co, so, half_l, half_w = (
-        np.take(v, maybe) for v in (a, n, po, sa, s1, x_o, y_o, co, so, half_l, half_w))
-    s_o, lateral, c, sn = path.project(row[a], x_o, y_o, s1, NEWTON_ITERATIONS - 1)
-
-    # 3. boxes overlapping the corridor ahead of the follower's centre; gap bumper to bumper
-    cos_d = np.abs(co * c + so * sn)  # object heading relative to the path tangent
-    sin_d = np.abs(so * c - co * sn)
-    along_extent = half_l * cos_d + half_w * sin_d
-    across_extent = half_l * sin_d + half_w * cos_d
-    on = ((s_o > sa) & (s_o >= 0.0) & (s_o <= length_path[a] + along_extent)
-          & (np.abs(lateral) - across_extent < half_width[a])
-          & (s_o - along_extent < sa + ahead[a]))
-    gap = np.where(on, s_o - along_extent - sa - 0.5 * np.take(length_m, idx)[a], np.inf)
-
-    # 4. the nearest per follower
-    best = np.full(len(idx), np.inf)
-    np.minimum.at(best, a, gap)
-    win = np.flatnonzero(on & (gap <= best[a]))
-    dest = idx[a[win]]
-    leaders.gap_m.reshape(-1)[dest] = gap[win]
-    po = po[win]
-    speed = get(objects.vx) * c[win] + get(objects.vy) * sn[win]
-    leaders.speed_mps.reshape(-1)[dest] = speed
-    leaders.index.reshape(-1)[dest] = n[win]
+    excluded = np.full(len(idx), -1, np.int64) if exclude is None else np.take(exclude, idx)
+    out = np.full(len(idx), np.inf), np.zeros(len(idx)), np.full(len(idx), -1, np.int64)
+    kernels.corridor_leaders(
+        *path._flat_frame(), path.num_points, path.spacing_m, path.length_m, NEWTON_ITERATIONS,
+        PROJECTION_TOLERANCE_M, MIN_NEWTON_SCALE, NEWTON_TOLERANCE_M, PREFILTER_MARGIN_M,
+        idx // fsz, np.take(rows, idx), np.take(s, idx), np.take(lookahead_m, idx), np.take(width_m, idx),
+        np.take(length_m, idx), excluded.astype(np.int64), objects.x, objects.y, np.cos(objects.heading),
+        np.sin(objects.heading), objects.length, objects.width, objects.vx, objects.vy, objects.valid, *out)
+    leaders.gap_m.reshape(-1)[idx], leaders.speed_mps.reshape(-1)[idx], leaders.index.reshape(-1)[idx] = out
     return leaders
 
 

@@ -1,0 +1,224 @@
+"""Compiled inner loops (numba) of the simulator's hottest queries, one scalar loop per pair.
+
+The array versions of these queries spent their time in dozens of short numpy passes over
+(followers x objects) temporaries; here each pair is one pass of scalar code. The arithmetic
+is the array code's, operation for operation and in the same precision (float32 where it was
+float32), so results are identical to the last bit: a generated set is byte-identical to one
+made by the array code (checked with ``cmp`` on synth-hard and synth-random ``--num 1``).
+No fast-math: numba does not fuse multiply-adds or reorder without it.
+
+- `newton_point`: projection of one point on a resampled path (`paths.BatchedPaths.project`);
+- `corridor_leaders`: the leader-on-corridor search of `paths.corridor_leaders`, steps 1-4;
+- `lane_hits`, `best_hits`: point-in-lane queries of `maps.MetricLaneGrid.hits` and `LaneHits.best`.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True)
+
+
+@numba.njit(**_JIT)
+def newton_point(px, py, pc, ps, base, last, inv, spacing, x, y, st, iterations, tolerance, min_scale):
+    """Newton steps of point (x, y) on the path row whose flat frame starts at ``base`` (last
+    point index ``last``) from arc ``st``; returns (s, lateral, cos, sin) of the last step.
+
+    A step from the nearest point moves by along / max(1 - curvature * lateral, min_scale); the
+    point stops once a step is no larger than ``tolerance`` (see `BatchedPaths.project`)."""
+    s = lateral = c = sn = st
+    for it in range(iterations):
+        u = st * inv + 0.5  # nearest point: floor(u + 0.5), clamped to the path
+        if u < 0.0:
+            u = 0.0
+        i = min(np.int64(u), last)
+        k = base + i
+        dx, dy = x - px[k], y - py[k]
+        ci, si = pc[k], ps[k]
+        along, lat = dx * ci + dy * si, dy * ci - dx * si
+        k1 = base + min(i + 1, last)
+        curvature = (ci * ps[k1] - si * pc[k1]) * inv  # [1/m], 0 at the row's last point
+        new = i * spacing + along / max(1.0 - curvature * lat, min_scale)
+        s, lateral, c, sn = new, lat, ci, si
+        if not abs(new - st) > tolerance:
+            break
+        st = new
+    return s, lateral, c, sn
+
+
+@numba.njit(**_JIT)
+def project_points(px, py, pc, ps, num_points, rows, last, x, y, s_init, iterations, inv, spacing,
+                   tolerance, min_scale):
+    """`newton_point` for points (M,) on path rows (M,); last (M,) each row's last point index."""
+    m = len(rows)
+    s, lateral, c, sn = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    for j in range(m):
+        s[j], lateral[j], c[j], sn[j] = newton_point(px, py, pc, ps, rows[j] * num_points, last[j], inv, spacing,
+                                                     x[j], y[j], s_init[j], iterations, tolerance, min_scale)
+    return s, lateral, c, sn
+
+
+@numba.njit(**_JIT)
+def frame_at(px, py, pc, ps, num_points, spacing, row, s):
+    """Frame (x, y, cos, sin) at arc s of a path row, interpolated (`BatchedPaths.frame_at`)."""
+    u = min(max(s / spacing, 0.0), num_points - 1)
+    i = min(np.int64(u), num_points - 2)
+    f = u - i
+    k = row * num_points + i
+    return (px[k] + f * (px[k + 1] - px[k]), py[k] + f * (py[k + 1] - py[k]),
+            pc[k] + f * (pc[k + 1] - pc[k]), ps[k] + f * (ps[k + 1] - ps[k]))
+
+
+@numba.njit(**_JIT)
+def corridor_leaders(px, py, pc, ps, num_points, spacing, path_length, newton_iterations, projection_tol,
+                     min_scale, newton_tol, prefilter_margin,
+                     fb, row, s_f, ahead, width_f, length_f, exclude,
+                     x, y, cos_h, sin_h, length, width, vx, vy, valid,
+                     gap_out, speed_out, index_out):
+    """The nearest object on each follower's corridor (`paths.corridor_leaders` steps 1-4).
+
+    Followers (A,): scenario fb, path row, centre arc s_f [m], lookahead [m], box width and
+    length [m], excluded object (-1 none). Objects (B, N): x, y [m], cos and sin of the heading,
+    length, width [m], velocity [m/s], valid. Writes each follower's gap [m] (inf none), the
+    leader's speed along the path [m/s] and its index (-1 none).
+    """
+    inv = 1.0 / spacing
+    bsz, nsz = x.shape
+    # per object: the circle radius [m]; float32 position relative to its scenario's origin
+    radius = np.empty((bsz, nsz))
+    ox32, oy32 = np.empty((bsz, nsz), np.float32), np.empty((bsz, nsz), np.float32)
+    radius32 = np.empty((bsz, nsz), np.float32)
+    for b in range(bsz):
+        for n in range(nsz):
+            radius[b, n] = 0.5 * np.sqrt(length[b, n] * length[b, n] + width[b, n] * width[b, n])
+            radius32[b, n] = np.float32(radius[b, n])
+            ox32[b, n] = np.float32(x[b, n] - x[b, 0]) if valid[b, n] else np.float32(np.nan)  # NaN fails
+            oy32[b, n] = np.float32(y[b, n] - y[b, 0])
+    zero32 = np.float32(0.0)
+    for a in range(len(fb)):
+        b, r = fb[a], row[a]
+        base, last = r * num_points, np.int64(np.rint(path_length[r] * inv))
+        sa, half_width, reach_m = s_f[a], 0.5 * width_f[a], ahead[a]
+        # 1. the corridor's centreline lies in the ellipse with foci at its ends and major axis
+        #    its arc R, so within sqrt(R^2 - chord^2) / 2 of the chord segment
+        arc = min(reach_m, max(path_length[r] - sa, 0.0))
+        sx, sy, _, _ = frame_at(px, py, pc, ps, num_points, spacing, r, sa)
+        ex_, ey_, _, _ = frame_at(px, py, pc, ps, num_points, spacing, r, sa + arc)
+        ux, uy = ex_ - sx, ey_ - sy
+        chord = np.sqrt(ux * ux + uy * uy)
+        ux, uy = ux / max(chord, 1e-9), uy / max(chord, 1e-9)
+        bulge = 0.5 * np.sqrt(max(arc * arc - chord * chord, 0.0))
+        # float32 relative to the origin: exact enough for a test with a margin
+        sx32, sy32 = np.float32(sx - x[b, 0]), np.float32(sy - y[b, 0])
+        ux32, uy32, chord32 = np.float32(ux), np.float32(uy), np.float32(chord)
+        reach_add32 = np.float32(bulge + half_width + prefilter_margin)
+        best = np.inf
+        for n in range(nsz):
+            dx = ox32[b, n] - sx32
+            dy = oy32[b, n] - sy32
+            along = dx * ux32
+            along += dy * uy32
+            along = max(along, zero32)
+            along = min(along, chord32)
+            dx -= along * ux32
+            dy -= along * uy32
+            d2 = dx * dx
+            d2 += dy * dy
+            reach = radius32[b, n] + reach_add32
+            reach *= reach
+            if not d2 < reach or n == exclude[a]:
+                continue
+            # 2. one Newton step from the chord length; the rest unless plainly off the corridor
+            xo, yo, co, so = x[b, n], y[b, n], cos_h[b, n], sin_h[b, n]
+            hl, hw = 0.5 * length[b, n], 0.5 * width[b, n]
+            ex, ey = xo - sx, yo - sy
+            s_init = sa + np.sqrt(ex * ex + ey * ey)
+            s1, lat1, c1, sn1 = newton_point(px, py, pc, ps, base, last, inv, spacing, xo, yo, s_init, 1,
+                                             projection_tol, min_scale)
+            across1 = hl * abs(so * c1 - co * sn1) + hw * abs(co * c1 + so * sn1)
+            r_o = radius[b, n]
+            slack = newton_tol + 2.0 * abs(s1 - s_init)
+            if not ((abs(lat1) - across1 < half_width + slack) and (s1 + r_o > sa - slack)
+                    and (s1 - r_o < sa + reach_m + slack)):
+                continue
+            s_o, lateral, c, sn = newton_point(px, py, pc, ps, base, last, inv, spacing, xo, yo, s1,
+                                               newton_iterations - 1, projection_tol, min_scale)
+            # 3. a box overlapping the corridor ahead of the follower's centre; bumper-to-bumper gap
+            cos_d = abs(co * c + so * sn)  # heading relative to the path tangent
+            sin_d = abs(so * c - co * sn)
+            along_extent = hl * cos_d + hw * sin_d
+            across_extent = hl * sin_d + hw * cos_d
+            if not ((s_o > sa) and (s_o >= 0.0) and (s_o <= path_length[r] + along_extent)
+                    and (abs(lateral) - across_extent < half_width) and (s_o - along_extent < sa + reach_m)):
+                continue
+            gap = s_o - along_extent - sa - 0.5 * length_f[a]
+            # 4. the nearest; on a tie the later object (as the array code's last write)
+            if gap <= best:
+                best = gap
+                gap_out[a] = gap
+                speed_out[a] = vx[b, n] * c + vy[b, n] * sn
+                index_out[a] = n
+
+
+@numba.njit(**_JIT)
+def lane_hits(local, cell32, grid_x, grid_y, cell_table, cell_count, table, seg_lane, no_lane, with_fields,
+              lane, s, lateral, heading):
+    """`maps.MetricLaneGrid.hits` per point: every listed segment of the point's cell whose
+    accepted rectangle contains it (float32, as the grid's table). local (P, 2) float32 points
+    relative to the grid origin; table (F, S + 1) fields sx, sy, dx, dy, lo, hi, left, right, s0,
+    len, heading. Fills lane (P, M) (no_lane where not inside) and, with ``with_fields``, the
+    arc s along the lane, the lateral offset and the lane heading of every listed segment."""
+    zero32 = np.float32(0.0)
+    for j in range(local.shape[0]):
+        px, py = local[j, 0], local[j, 1]
+        if not (np.isfinite(px) and np.isfinite(py)):
+            continue
+        cx, cy = np.int64(np.floor(px / cell32)), np.int64(np.floor(py / cell32))
+        if cx < 0 or cy < 0 or cx >= grid_x or cy >= grid_y:
+            continue
+        cid = cx * grid_y + cy
+        for q in range(cell_count[cid]):
+            g = cell_table[cid, q]
+            rx, ry = px - table[0, g], py - table[1, g]
+            along = rx * table[2, g] + ry * table[3, g]
+            lat = ry * table[2, g] - rx * table[3, g]
+            inside = (along >= table[4, g]) and (along <= table[5, g]) and (lat <= table[6, g]) and (-lat <= table[7, g])
+            lane[j, q] = seg_lane[g] if inside else no_lane
+            if with_fields:
+                s[j, q] = table[8, g] + min(max(along, zero32), table[9, g])
+                lateral[j, q] = lat
+                heading[j, q] = table[10, g]
+
+
+@numba.njit(**_JIT)
+def best_hits(lane, s, lateral, lane_heading, heading, use_heading, out_lane, out_s, out_heading):
+    """`maps.LaneHits.best` per point: the hit with the smallest |lateral| + 10 |heading
+    difference| (float32, the difference wrapped to [-pi, pi]); the first on a tie; only points in
+    several lanes are ranked. Writes lane (NO_LANE = -1 none), s and lane heading (NaN none)."""
+    two_pi = np.float32(2.0 * np.pi)
+    ten = np.float32(10.0)
+    for j in range(lane.shape[0]):
+        k, count = 0, 0
+        for q in range(lane.shape[1]):
+            if lane[j, q] >= 0:
+                if count == 0:
+                    k = q
+                count += 1
+        if count > 1:
+            best = np.float32(np.inf)
+            for q in range(lane.shape[1]):
+                if lane[j, q] < 0:
+                    continue
+                cost = abs(lateral[j, q])
+                if use_heading:
+                    dh = lane_heading[j, q] - heading[j]
+                    dh -= two_pi * np.rint(dh / two_pi)
+                    cost += ten * abs(dh)
+                if cost < best:
+                    best, k = cost, q
+        out_lane[j] = lane[j, k]
+        if lane[j, k] < 0:
+            out_s[j], out_heading[j] = np.nan, np.nan
+        else:
+            out_s[j], out_heading[j] = np.float64(s[j, k]), np.float64(lane_heading[j, k])
