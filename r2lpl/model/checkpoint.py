@@ -15,9 +15,8 @@ import pathlib
 import numpy as np
 import torch
 
+from r2lpl import atomic
 from r2lpl.model import anchors as anchors_lib
-from r2lpl.model import features as features_lib
-from r2lpl.model import io as io_lib
 from r2lpl.model import planner as planner_lib
 
 FORMAT = "r2lpl-anchor-planner"
@@ -47,7 +46,7 @@ def save_checkpoint(path: str | os.PathLike, model: planner_lib.AnchorPlanner,
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "meta": dict(meta),
     }
-    io_lib.atomic_write(path, lambda fh: torch.save(payload, fh))
+    atomic.write_stream(path, lambda fh: torch.save(payload, fh))
 
 
 def _fail(path, what: str) -> ValueError:

@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from r2lpl import atomic
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import checkpoint as checkpoint_lib
 from r2lpl.model import losses
@@ -361,7 +362,4 @@ def write_report(figures: dict, path: str | pathlib.Path) -> pathlib.Path:
         if isinstance(x, (list, tuple)):
             return [clean(v) for v in x]
         return x
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(clean(figures), indent=2, sort_keys=True) + "\n")
-    tmp.replace(path)
-    return path
+    return atomic.write_text(path, json.dumps(clean(figures), indent=2, sort_keys=True) + "\n")

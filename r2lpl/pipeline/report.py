@@ -26,6 +26,7 @@ import math
 import pathlib
 from typing import Any, Callable, Optional, Sequence
 
+from r2lpl import atomic
 from r2lpl.storage import catalog as catalog_lib
 
 POLICY_PREFIX = "checkpoint:"
@@ -435,10 +436,5 @@ def build_report(store: str | pathlib.Path, run: str, compare: Sequence[str] | N
 def write_report(store: str | pathlib.Path, run: str, out: str | pathlib.Path,
                  compare: Optional[Sequence[str]] = None) -> pathlib.Path:
     """Write the page atomically; returns its path."""
-    out = pathlib.Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(build_report(store, run, compare), encoding="utf-8")
-    tmp.replace(out)
-    return out
+    return atomic.write_text(out, build_report(store, run, compare))
 

@@ -14,6 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from r2lpl import atomic
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import metrics as metrics_lib
 from r2lpl.sim import planners as planners_lib
@@ -37,12 +38,8 @@ class EvaluationResult:
     def write(self, out_dir: str | os.PathLike) -> pathlib.Path:
         out = pathlib.Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        tmp = out / "metrics.parquet.tmp"
-        pq.write_table(self.table, tmp)
-        os.replace(tmp, out / "metrics.parquet")
-        tmp = out / "summary.json.tmp"
-        tmp.write_text(json.dumps(self.summary, indent=2, sort_keys=True) + "\n")
-        os.replace(tmp, out / "summary.json")
+        atomic.write_via(out / "metrics.parquet", lambda tmp: pq.write_table(self.table, tmp))
+        atomic.write_text(out / "summary.json", json.dumps(self.summary, indent=2, sort_keys=True) + "\n")
         return out
 
 

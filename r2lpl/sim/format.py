@@ -17,6 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
+from r2lpl import atomic
 from r2lpl.sim import types
 
 FORMAT_KEY = b"r2lpl.format"
@@ -117,11 +118,7 @@ def _write_table(table: pa.Table, path: pathlib.Path) -> None:
     meta = dict(table.schema.metadata or {})
     meta[FORMAT_KEY] = FORMAT_VALUE
     table = table.replace_schema_metadata(meta)
-    tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table, tmp, compression="zstd")
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic.write_via(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
 
 
 def scenario_tables(scenario_set: types.ScenarioSet) -> dict[str, pa.Table]:

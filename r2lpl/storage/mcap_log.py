@@ -38,6 +38,8 @@ from mcap import stream_reader as mcap_stream_reader
 from mcap import writer as mcap_writer
 from mcap_protobuf import schema as mcap_schema
 
+from r2lpl import atomic
+
 FORMAT = "r2lpl.drive"
 FORMAT_VERSION = 1
 FRAME = "map"
@@ -508,17 +510,8 @@ def encode_drive(log: DriveLog) -> bytes:
 
 
 def write_drive(path: str | os.PathLike, log: DriveLog) -> pathlib.Path:
-    """Write ``log`` as MCAP at ``path`` atomically (``<path>.tmp``, fsync, rename)."""
-    path = pathlib.Path(path)
-    data = encode_drive(log)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return path
+    """Write ``log`` as MCAP at ``path`` atomically (`r2lpl.atomic`)."""
+    return atomic.write_bytes(path, encode_drive(log))
 
 
 def read_drive(path: str | os.PathLike) -> DriveLog:

@@ -1,7 +1,7 @@
 """The artifact store: one folder, files addressed by paths relative to it, written atomically.
 
 Layout (DESIGN.md): ``<store>/<run>/round=<r>/<stage>/<name>[-<shard>].<ext>``. Every write goes
-to a temporary file beside the target, is fsynced, then renamed over the target, so a reader
+to a temporary file beside the target, is fsynced, then renamed over the target (`r2lpl.atomic`), so a reader
 (or a glob in a catalog view) sees either no file or the whole file, never a part of one.
 """
 
@@ -12,14 +12,15 @@ import hashlib
 import os
 import pathlib
 import re
-import secrets
 import time
 from typing import Callable
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-TMP_SUFFIX = ".tmp"
+from r2lpl import atomic
+
+TMP_SUFFIX = atomic.TMP_SUFFIX
 _HASH_CHUNK_BYTES = 1 << 20
 # A part of a relative path: no separators, no leading dot (keeps '..' and hidden tmp names out).
 _PART = re.compile(r"^[A-Za-z0-9_=+][A-Za-z0-9_.=+\-]*$")
@@ -45,15 +46,6 @@ def sha256_file(path: str | os.PathLike) -> str:
         while chunk := f.read(_HASH_CHUNK_BYTES):
             h.update(chunk)
     return h.hexdigest()
-
-
-def _fsync_dir(path: pathlib.Path) -> None:
-    # The rename is durable only once the directory entry is on disk.
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class Store:
@@ -118,23 +110,14 @@ class Store:
         which no ``*.<ext>`` glob matches; ``sweep_tmp`` removes old ones.
         """
         target = self.abspath(rel)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        # A unique tmp name: two attempts of the same shard (a retry racing a straggler) must
-        # not write into one tmp file.
-        tmp = target.with_name(f"{target.name}.{os.getpid()}-{secrets.token_hex(4)}{TMP_SUFFIX}")
-        try:
+
+        def write_and_describe(tmp: pathlib.Path) -> ArtifactFile:
             write(tmp)
-            with open(tmp, "rb+") as f:
-                os.fsync(f.fileno())
-            digest = sha256_file(tmp)
-            size = tmp.stat().st_size
             rows = pq.read_metadata(tmp).num_rows if target.suffix == ".parquet" else None
-            os.replace(tmp, target)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        _fsync_dir(target.parent)
-        return ArtifactFile(rel_path=self._check_rel(rel), sha256=digest, rows=rows, bytes=size)
+            return ArtifactFile(rel_path=self._check_rel(rel), sha256=sha256_file(tmp), rows=rows,
+                                bytes=tmp.stat().st_size)
+
+        return atomic.write_via(target, write_and_describe)
 
     def write_parquet(self, rel: str, table: pa.Table, compression: str = "zstd") -> ArtifactFile:
         if not rel.endswith(".parquet"):

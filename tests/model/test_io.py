@@ -1,11 +1,10 @@
-"""The model's files: atomic, and the same arrays give the same bytes."""
+"""The model's .npz files: the same arrays give the same bytes."""
 
 from __future__ import annotations
 
 import time
 
 import numpy as np
-import pytest
 
 from r2lpl.model import io as io_lib
 
@@ -19,15 +18,3 @@ def test_save_npz_is_byte_identical_across_calls_and_loads_without_pickle(tmp_pa
     with np.load(tmp_path / "x.npz", allow_pickle=False) as z:
         assert np.array_equal(z["a"], arrays["a"]) and str(z["name"]) == "lib-1" and int(z["k"]) == 7
 
-
-def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path) -> None:
-    target = tmp_path / "m.bin"
-    io_lib.atomic_write(target, lambda fh: fh.write(b"old"))
-
-    def crash(fh) -> None:
-        fh.write(b"half")
-        raise OSError("disk full")
-
-    with pytest.raises(OSError, match="disk full"):
-        io_lib.atomic_write(target, crash)
-    assert target.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["m.bin"]
