@@ -89,3 +89,31 @@ def test_speed_limits_are_per_lane_with_nan_for_unknown() -> None:
     road = maps.RoadMap(straight_map(speed_limit_mps=None))
     assert np.isnan(road.speed_limit).all()
     assert maps.RoadMap(straight_map()).speed_limit.tolist() == [15.0, 15.0]
+
+
+def test_metric_lane_hits_and_best_lane_agree_with_lane_candidates_and_assign_lanes() -> None:
+    """The metrics' lane grid (`MetricLaneGrid.hits`, `LaneHits.best`) answers `lane_candidates`'
+    and `assign_lanes`' questions: the same lanes contain each point, the same one is best."""
+    from r2lpl.sim.synthetic import world
+
+    road = world.map_entry(0, "four-way-0").road  # overlapping connectors in the junction
+    rng = np.random.default_rng(3)
+    lo, hi = road.seg_start.min(0), road.seg_start.max(0)
+    xy = rng.uniform(lo, hi, (20000, 2))
+    heading = rng.uniform(-np.pi, np.pi, len(xy))
+    hits = maps.metric_lane_grid(road).hits(xy)
+    cand = road.lane_candidates(xy)
+    for k in range(len(xy)):
+        ours = set(hits.lane[k][hits.lane[k] >= 0].tolist())
+        theirs = set(cand["lane"][k][cand["inside"][k]].tolist())
+        assert ours == theirs, (k, xy[k])
+    several = np.array([len(set(h[h >= 0].tolist())) > 1 for h in hits.lane])
+    assert several.sum() > 100  # the junction's overlaps are exercised
+    lane, s, _ = hits.best(heading)
+    ref_lane, ref_s, _ = road.assign_lanes(xy, heading)
+    np.testing.assert_array_equal(lane, ref_lane)
+    # the same arc up to the joint overlap: both accept a point 0.5 m past an inner joint of a
+    # lane's polyline; the grid then clips it to that segment's end, lane_candidates does not
+    np.testing.assert_allclose(s, ref_s, atol=0.5)
+    assert np.mean(np.abs(s - ref_s)[lane >= 0] < 1e-3) > 0.95
+    assert np.isnan(s[lane < 0]).all() and (lane >= 0).sum() > 1000
