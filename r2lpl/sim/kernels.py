@@ -104,8 +104,8 @@ def corridor_leaders(px, py, pc, ps, num_points, spacing, path_length, newton_it
         #    its arc R, so within sqrt(R^2 - chord^2) / 2 of the chord segment
         arc = min(reach_m, max(path_length[r] - sa, 0.0))
         sx, sy, _, _ = frame_at(px, py, pc, ps, num_points, spacing, r, sa)
-        ex_, ey_, _, _ = frame_at(px, py, pc, ps, num_points, spacing, r, sa + arc)
-        ux, uy = ex_ - sx, ey_ - sy
+        end_x, end_y, _, _ = frame_at(px, py, pc, ps, num_points, spacing, r, sa + arc)
+        ux, uy = end_x - sx, end_y - sy
         chord = np.sqrt(ux * ux + uy * uy)
         ux, uy = ux / max(chord, 1e-9), uy / max(chord, 1e-9)
         bulge = 0.5 * np.sqrt(max(arc * arc - chord * chord, 0.0))
