@@ -18,6 +18,8 @@ import numba
 import numpy as np
 
 _JIT = dict(cache=True, nogil=True)
+# rows of the lane-segment table `lane_hits` reads (`maps.MetricLaneGrid.table`), in this order
+LANE_TABLE_FIELDS = ("sx", "sy", "dx", "dy", "lo", "hi", "left", "right", "s0", "len", "heading")
 
 
 @numba.njit(**_JIT)
@@ -166,9 +168,9 @@ def lane_hits(local, cell32, grid_x, grid_y, cell_table, cell_count, table, seg_
               lane, s, lateral, heading):
     """`maps.MetricLaneGrid.hits` per point: every listed segment of the point's cell whose
     accepted rectangle contains it (float32, as the grid's table). local (P, 2) float32 points
-    relative to the grid origin; table (F, S + 1) fields sx, sy, dx, dy, lo, hi, left, right, s0,
-    len, heading. Fills lane (P, M) (no_lane where not inside) and, with ``with_fields``, the
-    arc s along the lane, the lateral offset and the lane heading of every listed segment."""
+    relative to the grid origin; table (F, S + 1) with rows LANE_TABLE_FIELDS. Fills lane (P, M)
+    (no_lane where not inside) and, with ``with_fields``, the arc s along the lane, the lateral
+    offset and the lane heading of every listed segment."""
     zero32 = np.float32(0.0)
     for j in range(local.shape[0]):
         px, py = local[j, 0], local[j, 1]

@@ -378,7 +378,7 @@ import weakref  # noqa: E402  (kept inside this block on purpose)
 
 METRIC_GRID_CELL_M = 1.0
 METRIC_GRID_MAX_CELLS = 4_000_000
-_SEG_FIELDS = ("sx", "sy", "dx", "dy", "lo", "hi", "left", "right", "s0", "len", "heading")
+_SEG_FIELDS = kernels.LANE_TABLE_FIELDS  # the table's rows, in the order the kernel reads them
 _F = {name: i for i, name in enumerate(_SEG_FIELDS)}
 
 
@@ -470,7 +470,8 @@ class MetricLaneGrid:
         """Every lane whose surface contains each point of (..., 2); arrays (..., M).
 
         Each point tests the segments its cell lists (`kernels.lane_hits`: most cells list one or
-        two, a few many), so the work follows the real counts, not the widest cell. With ``lanes_only`` only ``lane`` is filled (s, lateral, heading are None).
+        two, a few many), so the work follows the real counts, not the widest cell. With
+        ``lanes_only`` only ``lane`` is filled (s, lateral, heading are None).
         """
         pts = np.asarray(xy, dtype=np.float64)
         shape = pts.shape[:-1]
