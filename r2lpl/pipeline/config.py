@@ -343,7 +343,7 @@ VARIANT_VALUES: dict[str, dict[str, Any]] = {
     "r2-sft": {"retrieve": {"mode": "r2"}, "lpl": _NO_LPL},  # R² targets only: no memory, no DER, no expert mix
     "road-sft": {"retrieve": {"mode": "road"}, "lpl": _NO_LPL},  # the log re-anchored at rollout states
     # expert-log SFT: one round of fine-tuning on the expert states of the rounds' own scenario
-    # set only (stage `expert-samples`; the rollout still runs, its mined frames go unused)
+    # set only (stage `expert-samples`); the round skips rollout, mining, retrieval and memory
     "expert-sft": {"lpl": {"expert_only": True}, "rocl": {"rounds": 1}},
 }
 

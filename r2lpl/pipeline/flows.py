@@ -152,10 +152,10 @@ class RoundRef(pydantic.BaseModel):
 
     round: int
     checkpoint: common.ArtifactRef
-    memory: common.StageResult
+    memory: Optional[common.StageResult]  # None: expert-log SFT keeps no memory
     evaluations: tuple[evaluate_tasks.EvaluationRef, ...]
     backward_transfer: common.ArtifactRef
-    statuses: dict[str, str]  # stage -> completed | cached (several shards: completed if any was)
+    statuses: dict[str, str]  # stage -> completed | cached | skipped (several shards: completed if any was)
 
 
 def find_stage(root: str, run: str, round_: int, stage: str, shard: Optional[str] = None) -> Optional[common.StageResult]:
@@ -187,7 +187,7 @@ def round_inputs_task(root: str, run: str, round_: int) -> Optional[RoundInputs]
         raise RuntimeError(f"run {run!r}: round {prev} has no trained checkpoint in the catalog; run round {prev} "
                            f"first (prefect deployment run rocl/round -p run={run} -p round={prev})")
     memory = find_stage(root, run, prev, "memory") if prev > BASE_ROUND else None
-    if prev > BASE_ROUND and memory is None:
+    if memory is None and find_stage(root, run, prev, "mine") is not None:  # expert-log SFT rounds mine nothing
         raise RuntimeError(f"run {run!r}: round {prev} has no memory in the catalog; re-run round {prev}")
     samples = find_stage(root, run, BASE_ROUND, "samples")
     expert = next((f for f in (samples.files if samples else ()) if f.rel_path.endswith("samples-train.npz")), None)
@@ -248,39 +248,43 @@ def rocl_round_stages(root: str, run: str, round_: int, cfg: config_lib.RunConfi
     if round_ == 1 and cfg.rocl.evaluate_base:  # the curve's round 0: pi_0 and the expert, beside the rollout
         base_eval = submit_evaluation(root, run, BASE_ROUND, cfg, inputs.checkpoint, (cfg.rocl.expert_planner,))
 
-    # 1. rollout pi_r closed loop (NR) on the set, sharded
-    shards = evaluate_tasks.plan_shards_task(root, scen, cfg.rollout.shards)
-    rollouts = common.resolve_all(
-        rollout_tasks.rollout_shard_task.map(unmapped(root), unmapped(run), unmapped(round_), unmapped(scen),
-                                             shard=shards, checkpoint=unmapped(inputs.checkpoint),
-                                             cfg_section=unmapped(cfg.rollout)),
-        [f"rollout shard {s.index + 1} of {s.count}" for s in shards], f"round {round_} rollout shards")
-    # 2. mine the states that led to mistakes
-    mined = mine_tasks.mine_task(root, run, round_, rollouts, cfg.mine)
-    # 3. retrieve a corrective target at each recoverable mined state, sharded like the rollout
-    targets = common.resolve_all(
-        retrieve_tasks.retrieve_shard_task.map(unmapped(root), unmapped(run), unmapped(round_), unmapped(scen),
-                                               mined=unmapped(mined), rollouts=unmapped(rollouts), shard=shards,
-                                               checkpoint=unmapped(inputs.checkpoint),
-                                               cfg_section=unmapped(cfg.retrieve)),
-        [f"retrieve shard {s.index + 1} of {s.count}" for s in shards], f"round {round_} retrieve shards")
+    rollouts, mined, targets, memory = [], None, [], None
+    if not cfg.lpl.expert_only:  # expert-log SFT (METHOD.md §7) learns from the logs alone: no stages 1-3, 5
+        # 1. rollout pi_r closed loop (NR) on the set, sharded
+        shards = evaluate_tasks.plan_shards_task(root, scen, cfg.rollout.shards)
+        rollouts = common.resolve_all(
+            rollout_tasks.rollout_shard_task.map(unmapped(root), unmapped(run), unmapped(round_), unmapped(scen),
+                                                 shard=shards, checkpoint=unmapped(inputs.checkpoint),
+                                                 cfg_section=unmapped(cfg.rollout)),
+            [f"rollout shard {s.index + 1} of {s.count}" for s in shards], f"round {round_} rollout shards")
+        # 2. mine the states that led to mistakes
+        mined = mine_tasks.mine_task(root, run, round_, rollouts, cfg.mine)
+        # 3. retrieve a corrective target at each recoverable mined state, sharded like the rollout
+        targets = common.resolve_all(
+            retrieve_tasks.retrieve_shard_task.map(unmapped(root), unmapped(run), unmapped(round_), unmapped(scen),
+                                                   mined=unmapped(mined), rollouts=unmapped(rollouts), shard=shards,
+                                                   checkpoint=unmapped(inputs.checkpoint),
+                                                   cfg_section=unmapped(cfg.retrieve)),
+            [f"retrieve shard {s.index + 1} of {s.count}" for s in shards], f"round {round_} retrieve shards")
     # 4. train pi_{r+1} on D_r, replaying M_r (and mixing in expert samples); expert-log SFT
-    #    trains on the expert states of the rounds' own set instead (METHOD.md §7)
+    #    trains on the expert states of the rounds' own set instead
     samples = [f for t in targets for f in t.files if f.rel_path.endswith(".npz")]
     expert = (pretrain_tasks.set_samples_task(root, run, round_, scen, inputs.anchors, cfg.pretrain)
               if cfg.lpl.expert_only else inputs.expert)
     trained = train_tasks.train_task(root, run, round_, inputs.checkpoint, samples, inputs.memory, expert, cfg.lpl)
     # 5. memory update: M_{r+1} from M_r and D_r by priority, bucket-balanced
-    memory = memory_tasks.memory_update_task(root, run, round_, inputs.memory, targets, trained,
-                                             cfg.memory)
+    if not cfg.lpl.expert_only:
+        memory = memory_tasks.memory_update_task(root, run, round_, inputs.memory, targets, trained, cfg.memory)
     # 6. evaluate pi_{r+1} (NR and R, every set) and its backward transfer on earlier rounds' mined scenarios
     checkpoint = train_tasks.checkpoint_of(trained)
     evaluations = merge_evaluation(root, run, round_, submit_evaluation(root, run, round_, cfg, checkpoint))
     backward = evaluate_tasks.backward_transfer_task(root, run, round_, evaluations[0], scen)
     base = merge_evaluation(root, run, BASE_ROUND, base_eval, stage=BASE_STAGE)
-    statuses = {"rollout": _status(rollouts), "mine": mined.status, "retrieve": _status(targets),
-                "train": trained.status, "memory": memory.status, "evaluate": _status(evaluations),
+    statuses = {"rollout": _status(rollouts), "mine": _status([mined]), "retrieve": _status(targets),
+                "train": trained.status, "memory": _status([memory]), "evaluate": _status(evaluations),
                 **({"evaluate-base": _status(base)} if base else {})}
+    if cfg.lpl.expert_only:
+        statuses.update(dict.fromkeys(("rollout", "mine", "retrieve", "memory"), "skipped"))
     return RoundRef(round=round_, checkpoint=checkpoint, memory=memory, evaluations=tuple(evaluations),
                     backward_transfer=backward, statuses=statuses)
 

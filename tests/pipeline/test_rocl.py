@@ -141,8 +141,13 @@ def test_expert_log_sft_fine_tunes_on_the_expert_states_of_the_rounds_own_set(pr
 
     out = flows.rocl_loop(run="sft", store=str(tmp_path), preset="tiny", rounds=1,
                           overrides=overrides("rocl.variant=expert-sft", "rocl.evaluate_base=false"))
-    assert out["rounds"]["1"]["statuses"]["train"] == "completed"
+    statuses = out["rounds"]["1"]["statuses"]
+    assert statuses["train"] == statuses["evaluate"] == "completed"
+    # nothing of R² runs: no rollout, no mined frames, no targets, no memory
+    assert {statuses[s] for s in ("rollout", "mine", "retrieve", "memory")} == {"skipped"}
     cat = catalog_lib.Catalog(tmp_path)
+    assert count(cat, "SELECT count(*) FROM stage_runs WHERE run = 'sft' AND round = 1 "
+                      "AND stage IN ('rollout', 'mine', 'retrieve', 'memory')") == 0
     rounds_set = {s.scenario_id for s in fmt.read_scenario_set(
         tmp_path / "sft" / "round=0" / "scenarios" / SET)[0].scenarios}
     (path,) = [tmp_path / p for p in cat.query(
@@ -152,3 +157,11 @@ def test_expert_log_sft_fine_tunes_on_the_expert_states_of_the_rounds_own_set(pr
     used = cat.query("SELECT DISTINCT source, split_part(sample_id, '/', 2) AS scenario FROM sample_losses "
                      "WHERE run = 'sft' AND round = 1").to_pylist()
     assert {u["source"] for u in used} == {"expert"} and {u["scenario"] for u in used} <= rounds_set
+    # a further round finds no memory of round 1 (it kept none) and trains from round 1's policy
+    from r2lpl.model import checkpoint as checkpoint_lib
+
+    again = flows.rocl_round(run="sft", store=str(tmp_path), preset="tiny", round=2,
+                             overrides=overrides("rocl.variant=expert-sft"))
+    assert again["memory"] is None and again["statuses"]["train"] == "completed"
+    _, _, meta = checkpoint_lib.load_checkpoint(tmp_path / "sft" / "round=2" / "train" / "checkpoint.pt")
+    assert meta["parent"] == "sft/round=1/train/checkpoint.pt"
