@@ -36,19 +36,7 @@ def first_observation(batch_size: int) -> planners.Observation:
     """The runner's observation at the first simulated step of `batch_size` highway scenes."""
     scen = [_common.highway_scenario(i, num_steps=22) for i in range(batch_size)]
     road_maps = {"bench-road": maps.RoadMap(_common.highway_map())}
-    seen = []
-
-    class Recorder:
-        name, privileged = "recorder", False
-
-        def reset(self, batch_info=None):
-            pass
-
-        def plan(self, obs):
-            seen.append(obs)
-            return planners.ConstantVelocityPlanner().plan(obs)
-    runner.simulate(runner.make_batch(scen, road_maps), Recorder(), runner.SimConfig(controller="perfect"))
-    return seen[0]
+    return runner.first_observation(runner.make_batch(scen, road_maps))
 
 
 def bench_preset(name: str, obs: planners.Observation, repeats: int) -> dict:

@@ -227,12 +227,7 @@ def expert_samples(scenario_set: types.ScenarioSet, library: anchors_lib.AnchorL
     ``workers`` forked processes; the result is ordered by (scenario in the set, step) whatever
     the workers, so it is the same for any ``workers``. on_batch(n) after each batch of n scenarios.
     """
-    chunks: list[list[types.Scenario]] = []
-    by_map: dict[str, list[types.Scenario]] = {}
-    for s in scenario_set.scenarios:
-        by_map.setdefault(s.map_id, []).append(s)
-    for map_id in sorted(by_map):
-        chunks += list(runner.iter_batches(by_map[map_id], batch_size))
+    chunks = runner.batches_by_map(scenario_set.scenarios, batch_size)
     args = [(c, {c[0].map_id: scenario_set.maps[c[0].map_id]}, library, feature_cfg, target_cfg, stride_steps)
             for c in chunks]
     parts: list[SampleSet | None] = [None] * len(chunks)

@@ -109,12 +109,7 @@ def evaluate_set(scenario_set: types.ScenarioSet, planner_name: str,
     if mcap_dir is not None:
         mcap_dir = str(mcap_dir)
         cfg = dataclasses.replace(cfg, record_plans=True)
-    chunks: list[list[types.Scenario]] = []
-    by_map: dict[str, list[types.Scenario]] = {}
-    for s in scenario_set.scenarios:
-        by_map.setdefault(s.map_id, []).append(s)
-    for map_id in sorted(by_map):
-        chunks += list(runner.iter_batches(by_map[map_id], batch_size))
+    chunks = runner.batches_by_map(scenario_set.scenarios, batch_size)
     tables: list[pa.Table | None] = [None] * len(chunks)
     if workers <= 1:
         for i, c in enumerate(chunks):

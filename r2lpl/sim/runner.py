@@ -139,6 +139,15 @@ def iter_batches(scenarios: Sequence[types.Scenario], batch_size: int) -> Iterat
         yield list(scenarios[i:i + batch_size])
 
 
+def batches_by_map(scenarios: Sequence[types.Scenario], batch_size: int) -> list[list[types.Scenario]]:
+    """Lockstep batches with one map each: maps in sorted order, scenarios in the given order
+    (deterministic, whatever the workers that later simulate them)."""
+    by_map: dict[str, list[types.Scenario]] = {}
+    for s in scenarios:
+        by_map.setdefault(s.map_id, []).append(s)
+    return [chunk for m in sorted(by_map) for chunk in iter_batches(by_map[m], batch_size)]
+
+
 @dataclasses.dataclass(frozen=True)
 class SimulationResult:
     """A simulated batch: ego states, the tracks as simulated, and the metrics."""
@@ -279,3 +288,31 @@ def simulate(batch: SimBatch, planner: planners_lib.Planner, cfg: SimConfig = Si
     ))
     return SimulationResult(batch, ego_states, ego, objects, simulated, result_metrics,
                             plans, plan_times)
+
+
+class _FirstObservation(Exception):
+    def __init__(self, obs: planners_lib.Observation):
+        super().__init__("first observation")
+        self.obs = obs
+
+
+class _StopAtFirstPlan:
+    """A planner that ends the simulation at its first call, carrying the observation out."""
+
+    name, privileged = "first-observation", False
+
+    def reset(self, batch_info=None) -> None:
+        pass
+
+    def plan(self, obs: planners_lib.Observation) -> planners_lib.PlannedTrajectory:
+        raise _FirstObservation(obs)
+
+
+def first_observation(batch: SimBatch, cfg: SimConfig = SimConfig(controller="perfect")) -> planners_lib.Observation:
+    """The observation a planner receives at the batch's first simulated step, built by
+    `simulate` itself (features and planner tests, benches); nothing is simulated past it."""
+    try:
+        simulate(batch, _StopAtFirstPlan(), cfg)
+    except _FirstObservation as stop:
+        return stop.obs
+    raise ValueError("the batch has no simulated step: no planner was called")

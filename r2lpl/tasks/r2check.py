@@ -27,6 +27,7 @@ from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import samples as samples_lib
 from r2lpl.sim import controller as controller_lib
 from r2lpl.sim import metrics as metrics_lib
+from r2lpl.sim import runner as runner_lib
 from r2lpl.sim import types
 from r2lpl.tasks import retrieve as retrieve_lib
 from r2lpl.tasks import retrieve_stage
@@ -85,7 +86,7 @@ def resimulate(ctx: retrieve_stage.BatchContext, rows: np.ndarray, steps: np.nda
     window = types.Trajectory(*(np.stack([getattr(w, f.name) for w in wins])
                                 for f in dataclasses.fields(types.Trajectory)))  # (M, N, H+1) logged, from now
     valid = (steps[:, None] + np.arange(h + 1)[None]) < batch.end[rows][:, None]
-    box = rollout_lib.runner_lib.ego_box_from_state(states)
+    box = runner_lib.ego_box_from_state(states)
     ego = types.Trajectory(box["x"][:, None], box["y"][:, None], box["heading"][:, None], box["vx"][:, None],
                            box["vy"][:, None], np.full((m, 1, h + 1), types.EGO.length_m),
                            np.full((m, 1, h + 1), types.EGO.width_m), valid[:, None])
@@ -166,7 +167,7 @@ def r2check(scenarios: Sequence[types.Scenario], road_maps: dict, policy: Any, c
             workers: int = 1, on_chunk: Callable[[int], None] | None = None) -> R2CheckResult:
     """The R² check on a scenario set; ``policy`` a checkpoint path (needed for workers > 1) or
     an AnchorPolicy-like object. Chunks are the rollout's lockstep batches."""
-    chunks = rollout_lib.rollout_batches(scenarios, cfg.rollout.batch_size)
+    chunks = runner_lib.batches_by_map(scenarios, cfg.rollout.batch_size)
     parts: list = [None] * len(chunks)
     if workers > 1 and len(chunks) > 1 and isinstance(policy, (str, os.PathLike)):
         ctx = multiprocessing.get_context("spawn")

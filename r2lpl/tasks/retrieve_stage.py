@@ -1,7 +1,7 @@
 """Stage `retrieve`: R² targets D_r at the mined frames of one rollout shard (METHOD.md §5).
 
 For a shard: the rollout's lockstep batches are rebuilt exactly (``rollout_events``' batch
-columns, `rollout.rollout_batches` order), the ego states come from ``rollout_steps`` (float64,
+columns, `runner.batches_by_map` order), the ego states come from ``rollout_steps`` (float64,
 exact), and for every mined frame
 
 1. the scene is restored (`retrieve.restore_scene`: rollout ego state and history, the logged

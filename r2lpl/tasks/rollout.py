@@ -1,6 +1,6 @@
 """Stage `rollout`: pi_r closed loop (NR) on the round's set, recorded step by step (METHOD.md §4).
 
-1. `rollout_batches`: the scenarios cut into lockstep batches, one map per batch (deterministic:
+1. `runner.batches_by_map`: the scenarios cut into lockstep batches, one map per batch (deterministic:
    the retrieve stage rebuilds the very same batches from ``rollout_events``' batch columns);
 2. `rollout_policy`: each batch simulated with the policy (LQR, log agents = NR) through a
    `RecordingPolicy`, which keeps per planned step the ego state (7,), the chosen anchor and its
@@ -139,14 +139,6 @@ class RolloutOutput:
 # ----------------------------------------------------------------------------- batches, observations
 
 
-def rollout_batches(scenarios: Sequence[types.Scenario], batch_size: int) -> list[list[types.Scenario]]:
-    """Lockstep batches with one map each: maps in sorted order, scenarios in the given order."""
-    by_map: dict[str, list[types.Scenario]] = {}
-    for s in scenarios:
-        by_map.setdefault(s.map_id, []).append(s)
-    return [chunk for m in sorted(by_map) for chunk in runner_lib.iter_batches(by_map[m], batch_size)]
-
-
 def ego_track_from_states(batch: runner_lib.SimBatch, ego_states: np.ndarray, known: np.ndarray) -> types.Trajectory:
     """(B, 1, T) ego box track as the runner builds it: the log up to ``start``, then boxes from
     the rollout's rear-axle states (B, T, 7) on the simulated steps ``known`` (B, T) holds."""
@@ -219,7 +211,7 @@ def rollout_policy(scenarios: Sequence[types.Scenario], road_maps: dict, policy:
     AnchorPolicy-like object. Logs are written to ``logs_dir`` when ``cfg.write_logs``."""
     policy = load_policy(policy)
     batches, steps, events, paths = [], [], [], []
-    for i, chunk in enumerate(rollout_batches(scenarios, cfg.batch_size)):
+    for i, chunk in enumerate(runner_lib.batches_by_map(scenarios, cfg.batch_size)):
         rb = simulate_batch(i, chunk, road_maps, policy, cfg)
         batches.append(rb)
         steps.append(steps_table(rb, cfg.mining))

@@ -53,20 +53,7 @@ def first_observation(scenarios: list[types.Scenario], map_data: dict[str, types
                       road_maps: dict | None = None) -> planners.Observation:
     """The runner's observation at the first simulated step (its real construction)."""
     road_maps = road_maps or {k: maps.RoadMap(v) for k, v in map_data.items()}
-    batch = runner.make_batch(scenarios, road_maps)
-    seen = []
-
-    class Recorder:
-        name, privileged = "recorder", False
-
-        def reset(self, batch_info=None):
-            pass
-
-        def plan(self, obs):
-            seen.append(obs)
-            return planners.ConstantVelocityPlanner().plan(obs)
-    runner.simulate(batch, Recorder(), runner.SimConfig(controller="perfect"))
-    return seen[0]
+    return runner.first_observation(runner.make_batch(scenarios, road_maps))
 
 
 def transform_map(data: types.MapData, angle: float, shift: np.ndarray) -> types.MapData:

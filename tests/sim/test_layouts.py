@@ -15,7 +15,7 @@ import shapely
 from r2lpl.sim import format as fmt
 from r2lpl.sim import maps, types
 from r2lpl.sim import synthetic
-from r2lpl.sim.synthetic import intersections, layouts
+from r2lpl.sim.synthetic import curves, intersections, layouts
 
 matplotlib.use("Agg")
 
@@ -167,7 +167,7 @@ def test_tight_curve_route_reaches_the_minimum_radius(name: str) -> None:
     # the lanes off the inside are gentler: every other forward lane stays below 1 / radius
     for k in range(1, layout.meta["lanes_per_direction"]):
         lanes = _lanes(layout)
-        peak = max(layouts.max_curvature(layouts.Curve(lanes[l].centerline, maps.polyline_heading(
+        peak = max(curves.max_curvature(curves.Curve(lanes[l].centerline, maps.polyline_heading(
             lanes[l].centerline))) for l in layout.routes[f"forward_lane{k}"])
         assert peak < 1.0 / radius
 
@@ -175,7 +175,7 @@ def test_tight_curve_route_reaches_the_minimum_radius(name: str) -> None:
 def test_speed_limits_drop_on_tight_curves_and_turns() -> None:
     layout = all_layouts()["curves-0"]
     limits = [layout.lane(l).speed_limit for l in layout.routes["tight_curve"]]
-    assert min(limits) == pytest.approx(math.sqrt(layouts.CURVE_LATERAL_ACCEL_MPS2 * 15.0), abs=0.1)
+    assert min(limits) == pytest.approx(math.sqrt(curves.CURVE_LATERAL_ACCEL_MPS2 * 15.0), abs=0.1)
     assert max(limits) == layout.meta["speed_limit_mps"]
     four = all_layouts()["four-way-0"]
     right = four.lane(four.routes["south_to_east_right_turn"][len(four.routes["south_to_east_right_turn"]) // 2])

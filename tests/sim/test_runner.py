@@ -107,6 +107,26 @@ def test_planner_sees_two_seconds_of_history_and_never_the_future(road) -> None:
         assert not obs.agents.valid[:, 0].any()  # the ego is not among the objects
 
 
+def test_first_observation_is_what_a_planner_is_shown_at_the_first_simulated_step(road) -> None:
+    spy = _Spy()
+    batch = runner.make_batch(_scenarios()[:2], road)
+    runner.simulate(batch, spy, runner.SimConfig(controller="perfect"))
+    first = runner.first_observation(batch)
+    assert first.step == spy.seen[0].step == batch.start
+    np.testing.assert_array_equal(first.ego_state, spy.seen[0].ego_state)
+    np.testing.assert_array_equal(first.agents.x, spy.seen[0].agents.x)
+    np.testing.assert_array_equal(first.ego_history.valid, spy.seen[0].ego_history.valid)
+
+
+def test_batches_by_map_have_one_map_each_in_a_fixed_order() -> None:
+    scen = _scenarios()  # a, b, c on map "straight"
+    other = [dataclasses.replace(s, scenario_id=f"{s.scenario_id}2", map_id="avenue") for s in scen]
+    mixed = [x for pair in zip(scen, other) for x in pair]  # a, a2, b, b2, c, c2
+    batches = runner.batches_by_map(mixed, 2)
+    # maps in sorted order ("avenue" first), scenarios in the given order, at most 2 per batch
+    assert [[s.scenario_id for s in b] for b in batches] == [["a2", "b2"], ["c2"], ["a", "b"], ["c"]]
+
+
 def test_config_refuses_unknown_controller() -> None:
     with pytest.raises(ValueError, match="controller 'pid'"):
         runner.SimConfig(controller="pid")

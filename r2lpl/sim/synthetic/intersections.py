@@ -27,7 +27,7 @@ import numpy as np
 import shapely
 
 from r2lpl.sim import types
-from r2lpl.sim.synthetic import layouts
+from r2lpl.sim.synthetic import curves, layouts
 
 CORNER_CLEARANCE_M = 1.5  # crossing road's edge -> crosswalk
 STOP_LINE_SETBACK_M = 1.0  # crosswalk -> stop line (end of the approach lane)
@@ -179,7 +179,7 @@ def build_junction(b: layouts.MapBuilder, junction_id: str, center: np.ndarray, 
                 width = 0.5 * (b.lanes[lane_in].width + b.lanes[lane_out].width)
                 limit = min(b.lanes[lane_in].speed_limit, b.lanes[lane_out].speed_limit)
                 cid = f"{junction_id}_{a.name[0]}{k_in}_to_{c.name[0]}{k_out}"
-                b.add_lane(cid, layouts.bezier(p0, h0, p3, h3, reach_m=width), width, limit,
+                b.add_lane(cid, curves.bezier(p0, h0, p3, h3, reach_m=width), width, limit,
                            f"{junction_id}_{a.name[0]}_to_{c.name[0]}", kind="lane_connector")
                 b.link(lane_in, cid)
                 b.link(cid, lane_out)
@@ -206,7 +206,7 @@ def build_junction(b: layouts.MapBuilder, junction_id: str, center: np.ndarray, 
                       xy + (a.left_width_m + layouts.SIDEWALK_WIDTH_M) * n]
     conn_polys = [_lane_polygon(b.lanes[cid]) for cid in connectors.values()]
     box = shapely.union_all(strips + conn_polys)
-    box = shapely.Polygon(layouts.largest_polygon(box).exterior)  # no pin-holes between connectors
+    box = shapely.Polygon(curves.largest_polygon(box).exterior)  # no pin-holes between connectors
     b.add_area("intersection", f"intersection_{junction_id}", box)
     arm_meta: dict[str, Any] = {}
     surface = box.buffer(CROSSWALK_OVERHANG_M)
@@ -217,7 +217,7 @@ def build_junction(b: layouts.MapBuilder, junction_id: str, center: np.ndarray, 
         far, near = dist - STOP_LINE_SETBACK_M, dist - STOP_LINE_SETBACK_M - layouts.CROSSWALK_WIDTH_M
         band = _frame_box(center, h, (near, far), (-reach, reach))
         cw_id = f"crosswalk_{junction_id}_{a.name}"
-        b.add_area("crosswalk", cw_id, layouts.largest_polygon(band.intersection(surface)))
+        b.add_area("crosswalk", cw_id, curves.largest_polygon(band.intersection(surface)))
         mid = center + 0.5 * (near + far) * _unit(h)
         n = _unit(h + math.pi / 2)
         axis_line = shapely.LineString([mid - reach * n, mid + reach * n]).intersection(b.crosswalks[cw_id])
@@ -250,7 +250,7 @@ def _arm_roads(b: layouts.MapBuilder, center: np.ndarray, specs: Sequence[tuple[
     arms = []
     for (name, h, n), d in zip(specs, dist):
         start = center + d * _unit(h)
-        road = layouts.add_road(b, f"{name}_arm", layouts.chain(start, h, [("line", arm_length_m)]), n, n,
+        road = layouts.add_road(b, f"{name}_arm", curves.chain(start, h, [("line", arm_length_m)]), n, n,
                                 lane_width_m, speed_limit_mps)
         arms.append(Arm(name, road, at_start=True))
     return arms
@@ -317,7 +317,7 @@ def make_city_grid(map_id: str, rng: np.random.Generator, block_m: float | None 
     roads: dict[str, layouts.Road] = {}
 
     def road(name: str, start: tuple[float, float], h: float, length: float, n: int) -> None:
-        roads[name] = layouts.add_road(b, name, layouts.chain(np.array(start), h, [("line", length)]), n, n,
+        roads[name] = layouts.add_road(b, name, curves.chain(np.array(start), h, [("line", length)]), n, n,
                                        w, limit)
 
     for r in range(2):
