@@ -297,7 +297,6 @@ def r2(
 ) -> None:
     """The R² check: rollout → mine → retrieve, then 4 s from each mined state with the target vs
     the policy's own choice (collision and off-road rates)."""
-    import dataclasses
 
     from r2lpl.model import checkpoint as checkpoint_lib
     from r2lpl.sim import evaluation

@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     store.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
-    from r2lpl.pipeline import config as config_lib, serve
+    from r2lpl.pipeline import config as config_lib
 
     try:
         cfg = config_lib.load_config(preset=args.preset, overrides=args.overrides)

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
 
 import pytest
 import torch
 
-from r2lpl.model import checkpoint, planner
+from r2lpl.model import checkpoint
 
 import test_planner as tp
 

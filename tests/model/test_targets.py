@@ -7,7 +7,7 @@ import pytest
 
 import scenes
 from r2lpl.model import anchors, targets
-from r2lpl.sim import controller, maps, scorer, types
+from r2lpl.sim import controller, maps, scorer
 
 T = anchors.ANCHOR_TIMES_S  # (20,) [s]
 CAR_X = 70.0  # [m] centre of the stopped car on lane0; its rear at 67.75 m

@@ -173,7 +173,7 @@ def waiting_for_pedestrian_to_cross(rng, catalog) -> st.Plan:
 def _midblock_pedestrians(rng, catalog) -> st.Plan:
     entry = catalog.pick(rng, ("pickup-0",))
     b = st.WorldBuilder(entry, rng)
-    layout, road = entry.layout, entry.road
+    layout = entry.layout
     name = "forward_lane1" if ("forward_lane1" in layout.routes and rng.random() < 0.4) else "main_straight"
     lanes = layout.routes[name]
     path = b.path(lanes)

@@ -365,7 +365,6 @@ def changing_lane(rng, catalog) -> st.Plan:
         target = list(chains[sides[int(rng.integers(len(sides)))]])
     s0 = float(rng.uniform(5.0, max(6.0, 0.25 * b.reference(path).length)))
     v0 = max(v0, 5.0)
-    ref_start = b.reference(path)
     x, y, _ = b.pose(path, s0)
     tgt_ref = road.reference_path(target)
     s0_t = float(tgt_ref.project(np.array([x, y]))[0])
