@@ -56,6 +56,31 @@ def test_pipeline_pretraining_follows_the_planner_presets_schedule_unless_told()
     assert (got.lr, got.warmup_steps, got.epochs) == (0.001, 5, 10)
 
 
+def test_run_config_sections_mirror_the_library_configs_field_for_field_and_default_for_default() -> None:
+    # the pydantic sections restate the library dataclasses' fields (validated, documented for
+    # deployments); a section left as it is must give the library's own defaults, so that a
+    # default changed in one place only fails here instead of forking the method's numbers
+    import dataclasses
+
+    from r2lpl.model import lpl
+    from r2lpl.tasks import memory, mine, retrieve, retrieve_stage, rollout, train
+
+    cfg = config_lib.RunConfig()
+    cases = {"memory": (memory.memory_config(cfg.memory), memory.MemoryConfig()),
+             "lpl": (train.lpl_config(cfg.lpl), lpl.LPLConfig()),
+             "mine": (mine.MiningConfig(**cfg.mine.model_dump()), mine.MiningConfig()),
+             "retrieve": (retrieve_stage.retrieval_config(cfg.retrieve), retrieve.RetrievalConfig()),
+             "rollout": (rollout.config_of(cfg.rollout), rollout.RolloutConfig())}
+    only_section = {"rollout": {"shards"}}  # the fan-out is the flow's, not the rollout's
+    only_library = {"rollout": {"mining"}}  # the rollout's mining is the `mine` section
+    for name, (converted, default) in cases.items():
+        section_fields = set(type(getattr(cfg, name)).model_fields)
+        library_fields = {f.name for f in dataclasses.fields(default)}
+        assert section_fields - library_fields == only_section.get(name, set()), name
+        assert library_fields - section_fields == only_library.get(name, set()), name
+        assert converted == default, name
+
+
 @pytest.mark.parametrize("text, field", [("evaluate:\n  shards: 0\n", "evaluate.shards"),
                                          ("evaluate:\n  shardz: 2\n", "evaluate.shardz"),
                                          ("runner:\n  task_runner: gpu\n", "runner.task_runner"),
