@@ -542,7 +542,8 @@ def report_cmd(
         "report.html"),
     store: StoreOpt = None,
     compare: Annotated[Optional[list[str]], typer.Option(
-        help="Runs for the variants table (repeatable); default: runs sharing RUN's prefix.")] = None,
+        help="Runs for the variants table (repeatable; RUN@STORE: a run of another store); default: runs "
+             "sharing RUN's prefix.")] = None,
 ) -> None:
     """An HTML report of a run's ROCL rounds: curves, tables, data evolution, worst scenarios."""
     from r2lpl.pipeline import report

@@ -128,7 +128,9 @@ def backward_transfer_rows(cat, run: str) -> list[dict]:
 
 def compare_runs(cat, run: str, compare: Sequence[str] | None) -> list[str]:
     """The runs of the variants table: ``compare`` (with ``run`` first), else every run sharing
-    ``run``'s prefix (its id up to the last '-' or '_', or the whole id)."""
+    ``run``'s prefix (its id up to the last '-' or '_', or the whole id). An entry ``RUN@STORE``
+    is a run of another store (variants run side by side, one store each: one writer per
+    catalog)."""
     if compare:
         return [run, *[r for r in compare if r != run]]
     cut = max(run.rfind("-"), run.rfind("_"))
@@ -137,11 +139,24 @@ def compare_runs(cat, run: str, compare: Sequence[str] | None) -> list[str]:
     return [run, *[r for r in found if r != run]]
 
 
+def run_and_store(entry: str, home: pathlib.Path) -> tuple[str, pathlib.Path]:
+    """A variants-table entry, ``RUN`` (of the report's store ``home``) or ``RUN@STORE``."""
+    run, at, store = entry.partition("@")
+    return run, (pathlib.Path(store).expanduser().resolve() if at else home)
+
+
 def variant_scores(cat, runs: Sequence[str], split: str, protocol: str = "NR") -> list[dict]:
-    return rows(cat, "SELECT s.run, s.round, s.score, r.config->'rocl'->>'variant' AS variant FROM scores s "
-                     "JOIN runs r USING (run) WHERE list_contains($runs, s.run) AND s.split = $split "
-                     "AND s.protocol = $protocol AND starts_with(s.planner, $prefix) ORDER BY s.run, s.round",
-                runs=list(runs), split=split, protocol=protocol, prefix=POLICY_PREFIX)
+    """The policy's score per round of each entry of ``runs`` on ``split`` (``run`` = the entry)."""
+    out = []
+    for entry in runs:
+        run, store = run_and_store(entry, cat.root)
+        found = rows(cat if store == cat.root else catalog_lib.Catalog(store),
+                     "SELECT s.round, s.score, r.config->'rocl'->>'variant' AS variant FROM scores s "
+                     "JOIN runs r USING (run) WHERE s.run = $run AND s.split = $split AND s.protocol = $protocol "
+                     "AND starts_with(s.planner, $prefix) ORDER BY s.round",
+                     run=run, split=split, protocol=protocol, prefix=POLICY_PREFIX)
+        out += [{"run": entry, **r} for r in found]
+    return out
 
 
 def worst_scenarios(cat, run: str, split: str, protocol: str = "NR", limit: int = WORST_SCENARIOS) -> list[dict]:

@@ -123,6 +123,21 @@ def test_variants_come_from_compare_or_the_prefix(fake_store) -> None:
     assert rounds == [0, 1, 2, 3] and [r["last"] for r in rows] == [74.0, 65.0]
 
 
+def test_variants_of_other_stores_join_the_table_as_run_at_store(fake_store, tmp_path) -> None:
+    # variants run side by side keep a store each (one writer per catalog)
+    elsewhere = tmp_path / "store-road"
+    fake_run(elsewhere, "cmp-road-sft", "road-sft", gain=2.0, rounds=2)
+    entry = f"cmp-road-sft@{elsewhere}"
+    runs = report.compare_runs(catalog_lib.Catalog(fake_store), "cmp-r2lpl", [entry])
+    rows, rounds = report.variants_rows(report.variant_scores(catalog_lib.Catalog(fake_store), runs, SPLIT), runs)
+    assert [(r["run"], r["variant"], r["last"]) for r in rows] == [("cmp-r2lpl", "r2lpl", 74.0),
+                                                                   (entry, "road-sft", 54.0)]
+    page = report.build_report(fake_store, "cmp-r2lpl", [entry])
+    assert "road-sft" in page and "<td>54.00</td>" in page
+    with pytest.raises(catalog_lib.CatalogError, match="no catalog"):
+        report.variant_scores(catalog_lib.Catalog(fake_store), [f"x@{tmp_path / 'nothing'}"], SPLIT)
+
+
 def test_cli_report_and_an_unknown_run(fake_store, tmp_path) -> None:
     res = CliRunner().invoke(cli.app, ["report", "--run", "cmp-r2lpl", "--store", str(fake_store),
                                        "--out", str(tmp_path / "r.html"), "--compare", "other"])
