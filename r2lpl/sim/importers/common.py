@@ -16,6 +16,10 @@ from typing import Callable, Iterable
 
 import numpy as np
 import scipy.signal
+import scipy.sparse
+import scipy.sparse.csgraph
+import scipy.spatial
+import shapely
 
 from r2lpl.sim import types
 
@@ -137,68 +141,88 @@ def angle_diff(a, b) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ lane graph
+# Both inferences look only at lane pairs a spatial index returns (endpoints within the gap,
+# centrelines within the offset), so a map of L lanes costs O(L) pairs, not L^2; each
+# returned pair is then tested with exactly the arithmetic of the all-pairs rule.
+_INDEX_SLACK_M = 1e-3  # [m] the index over-fetches by this much; the exact test decides
+
+
 def infer_lane_graph(lanes: list[types.Lane], max_gap_m: float = 1.5,
                      max_heading_diff_rad: float = np.radians(30.0)) -> list[types.Lane]:
     """Successors/predecessors from endpoint proximity: A -> B where A's end lies within
     ``max_gap_m`` of B's start and the headings there agree within ``max_heading_diff_rad``."""
+    if not lanes:
+        return []
     starts = np.array([ln.centerline[0] for ln in lanes])  # (L, 2)
     ends = np.array([ln.centerline[-1] for ln in lanes])
     h = np.array([heading_at_ends(ln.centerline) for ln in lanes])  # (L, 2) start, end
-    gap = np.hypot(*(ends[:, None, :] - starts[None, :, :]).transpose(2, 0, 1))  # (A, B)
-    ok = (gap <= max_gap_m) & (angle_diff(h[:, None, 1], h[None, :, 0]) <= max_heading_diff_rad)
-    np.fill_diagonal(ok, False)
+    near = scipy.spatial.cKDTree(starts).query_ball_point(ends, max_gap_m + _INDEX_SLACK_M)
+    a = np.repeat(np.arange(len(lanes)), [len(n) for n in near])  # (M,) candidate pairs a -> b
+    b = np.fromiter((j for n in near for j in n), dtype=np.int64, count=len(a))
+    gap = np.hypot(ends[a, 0] - starts[b, 0], ends[a, 1] - starts[b, 1])
+    ok = (gap <= max_gap_m) & (angle_diff(h[a, 1], h[b, 0]) <= max_heading_diff_rad) & (a != b)
+    a, b = a[ok], b[ok]
     ids = [ln.lane_id for ln in lanes]
-    return [dataclasses.replace(ln, successors=[ids[b] for b in np.flatnonzero(ok[i])],
-                                predecessors=[ids[a] for a in np.flatnonzero(ok[:, i])])
-            for i, ln in enumerate(lanes)]
+    succ, pred = [[] for _ in lanes], [[] for _ in lanes]
+    for i, j in sorted(zip(a.tolist(), b.tolist())):  # successors in lane order
+        succ[i].append(ids[j])
+    for i, j in sorted(zip(b.tolist(), a.tolist())):  # predecessors in lane order
+        pred[i].append(ids[j])
+    return [dataclasses.replace(ln, successors=succ[i], predecessors=pred[i]) for i, ln in enumerate(lanes)]
 
 
 def infer_neighbours(lanes: list[types.Lane], min_offset_m: float = 2.0, max_offset_m: float = 5.0,
                      max_heading_diff_rad: float = np.radians(15.0)) -> list[types.Lane]:
     """Same-direction left/right neighbours of ``kind == "lane"`` lanes: the nearest other
-    lane whose centreline passes beside this lane's midpoint at a lane-width offset."""
+    lane whose centreline passes beside this lane's midpoint at a lane-width offset (one
+    with a centreline vertex within ``max_offset_m + 50`` m of that midpoint)."""
     cand = [i for i, ln in enumerate(lanes) if ln.kind == "lane"]
     out = list(lanes)
-    for i in cand:
-        line = lanes[i].centerline
-        mid = resample_polyline(line, 3)[1:2]  # (1, 2) point at half the arc length
-        h_mid = project_to_polyline(mid, line)[1][0]
-        best = {"left": (np.inf, None), "right": (np.inf, None)}
-        for j in cand:
-            other = lanes[j].centerline
-            if j == i or np.min(np.hypot(*(other - mid).T)) > max_offset_m + 50.0:
-                continue
-            dist, head, lat = (v[0] for v in project_to_polyline(mid, other))
-            # beside, not beyond either end of the other lane
-            near_end = min(np.hypot(*(other[0] - mid[0])), np.hypot(*(other[-1] - mid[0])))
-            if not (min_offset_m <= dist <= max_offset_m) or near_end <= dist + 1e-6:
-                continue
-            if angle_diff(head, h_mid) > max_heading_diff_rad:
-                continue
-            side = "right" if lat > 0 else "left"  # the other lane is on the opposite side
-            if dist < best[side][0]:
-                best[side] = (dist, lanes[j].lane_id)
-        out[i] = dataclasses.replace(lanes[i], left_neighbor=best["left"][1],
-                                     right_neighbor=best["right"][1])
+    if not cand:
+        return out
+    lines = [lanes[i].centerline for i in cand]
+    mids = np.concatenate([resample_polyline(line, 3)[1:2] for line in lines])  # (C, 2) half the arc length
+    h_mid = np.array([project_to_polyline(m[None], line)[1][0] for m, line in zip(mids, lines)])
+    tree = shapely.STRtree(shapely.linestrings(np.concatenate(lines),
+                                                indices=np.repeat(np.arange(len(lines)), [len(c) for c in lines])))
+    q, t = tree.query(shapely.points(mids), predicate="dwithin", distance=max_offset_m + _INDEX_SLACK_M)
+    q, t = q[q != t], t[q != t]  # (M,) pairs: the midpoint of cand[q] beside the centreline of cand[t]
+    rows = []  # (q, t, dist, right) of the accepted pairs
+    for k in np.unique(t):  # one projection per other lane, of every midpoint near it
+        sel = q[t == k]
+        other, mid = lines[k], mids[sel]  # (P, 2), (K, 2)
+        vertex = np.min(np.hypot(other[None, :, 0] - mid[:, None, 0], other[None, :, 1] - mid[:, None, 1]), 1)
+        dist, head, lat = project_to_polyline(mid, other)
+        # beside, not beyond either end of the other lane
+        near_end = np.minimum(np.hypot(other[0, 0] - mid[:, 0], other[0, 1] - mid[:, 1]),
+                              np.hypot(other[-1, 0] - mid[:, 0], other[-1, 1] - mid[:, 1]))
+        ok = ((vertex <= max_offset_m + 50.0) & (min_offset_m <= dist) & (dist <= max_offset_m)
+              & (near_end > dist + 1e-6) & (angle_diff(head, h_mid[sel]) <= max_heading_diff_rad))
+        rows.extend(zip(sel[ok].tolist(), [int(k)] * int(ok.sum()), dist[ok].tolist(), (lat[ok] > 0).tolist()))
+    best: dict[tuple[int, bool], tuple[float, int]] = {}  # (lane, right) -> (dist, other): nearest, then first
+    for i, k, d, right in rows:  # the other lane lies on the side opposite to lat's sign
+        if (i, right) not in best or (d, k) < best[(i, right)]:
+            best[(i, right)] = (d, k)
+    for c, i in enumerate(cand):
+        left, right = best.get((c, False)), best.get((c, True))
+        out[i] = dataclasses.replace(lanes[i], left_neighbor=lanes[cand[left[1]]].lane_id if left else None,
+                                     right_neighbor=lanes[cand[right[1]]].lane_id if right else None)
     return out
 
 
 def assign_roadblocks(lanes: list[types.Lane]) -> list[types.Lane]:
     """Roadblock = the lanes linked by same-direction neighbour chains; id of its smallest lane."""
-    parent = {ln.lane_id: ln.lane_id for ln in lanes}
-
-    def find(a: str) -> str:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    for ln in lanes:
-        for n in (ln.left_neighbor, ln.right_neighbor):
-            if n in parent:
-                ra, rb = find(ln.lane_id), find(n)
-                parent[max(ra, rb)] = min(ra, rb)
-    return [dataclasses.replace(ln, roadblock_id=f"rb-{find(ln.lane_id)}") for ln in lanes]
+    node = {lane_id: k for k, lane_id in enumerate(dict.fromkeys(ln.lane_id for ln in lanes))}
+    ids = list(node)
+    edges = [(node[ln.lane_id], node[n]) for ln in lanes for n in (ln.left_neighbor, ln.right_neighbor)
+             if n in node]
+    a, b = (np.array(x, dtype=np.int64) for x in zip(*edges)) if edges else (np.zeros(0, np.int64),) * 2
+    graph = scipy.sparse.coo_array((np.ones(len(a)), (a, b)), shape=(len(ids), len(ids)))
+    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    smallest: dict[int, str] = {}
+    for k, lab in enumerate(label.tolist()):
+        smallest[lab] = min(smallest.get(lab, ids[k]), ids[k])
+    return [dataclasses.replace(ln, roadblock_id=f"rb-{smallest[label[node[ln.lane_id]]]}") for ln in lanes]
 
 
 # ------------------------------------------------------------------ route
