@@ -20,6 +20,7 @@ import numpy as np
 import scipy.spatial
 
 from r2lpl.sim import controller as controller_lib
+from r2lpl.sim import geometry
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import planners as planners_lib
 from r2lpl.sim import types
@@ -163,16 +164,14 @@ def _cut_lane(centerline: np.ndarray, piece_m: float, points: int) -> np.ndarray
     """(n, P, 2) pieces of equal arc length (n = round(length / piece_m), at least 1): cut by
     arc length only, so the pieces move with the map under a rigid transform."""
     c = np.asarray(centerline, dtype=np.float64)
-    seg = np.linalg.norm(np.diff(c, axis=0), axis=1)
-    keep = np.r_[True, seg > 1e-9]
-    c = c[keep]
+    c = c[geometry.distinct_points(c, 1e-9)]
     if len(c) < 2:
         return np.repeat(c[:1][None], points, axis=1) if len(c) else np.zeros((0, points, 2))
-    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
+    s = geometry.arc_length(c)
     n = max(1, int(round(s[-1] / piece_m)))
     edges = np.linspace(0.0, s[-1], n + 1)
     t = edges[:-1, None] + (edges[1:] - edges[:-1])[:, None] * np.linspace(0.0, 1.0, points)[None]
-    return np.stack([np.interp(t, s, c[:, 0]), np.interp(t, s, c[:, 1])], -1)
+    return geometry.interpolate_at_arc_length(t, s, c)
 
 
 def _point_heading(pts: np.ndarray) -> np.ndarray:

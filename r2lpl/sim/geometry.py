@@ -1,6 +1,10 @@
-"""Vectorised oriented-box geometry for collisions and time-to-collision.
+"""Plane geometry of the simulator: polylines by arc length, and oriented boxes.
 
-Every function broadcasts over any leading shape. A box is (x, y, heading, length, width):
+Polylines are (P, 2) arrays of points [m] in driving order. Arc length, resampling by spacing
+or by count and interpolation at arc lengths live here, once, for the maps, the paths, the
+importers, the features and the synthetic world.
+
+The box functions broadcast over any leading shape. A box is (x, y, heading, length, width):
 centre [m], heading [rad] counter-clockwise from +x, full length along the heading and full
 width across it [m]. Touching boxes overlap, as shapely's ``intersects`` (which the nuPlan
 devkit's ``in_collision`` uses) says.
@@ -17,6 +21,60 @@ wrap_angle = types.wrap_angle
 # Corner order of `box_corners` (front-left, front-right, rear-right, rear-left).
 CORNER_SIGNS = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])  # (4, [along, across])
 _TOUCH_TOL_M = 1e-9  # [m] slack so that exactly touching boxes count as overlapping
+
+
+# ------------------------------------------------------------------ polylines
+# Arc length is summed from segment lengths written two ways whose last bits differ: the
+# Euclidean norm (sqrt of the summed squares, most of the package) and np.hypot (the importers,
+# PDM's offset paths, the scenario-type checks). Each caller keeps the one it has always used,
+# so that every output stays byte-identical.
+def segment_lengths(points: np.ndarray) -> np.ndarray:
+    """(P-1,) lengths [m] of the segments of a (P, 2) polyline (Euclidean norm)."""
+    return np.linalg.norm(np.diff(points, axis=0), axis=1)
+
+
+def arc_length(points: np.ndarray) -> np.ndarray:
+    """(P,) cumulative arc length [m] of a (P, 2) polyline, 0 at its first point."""
+    return np.r_[0.0, np.cumsum(segment_lengths(points))]
+
+
+def arc_length_hypot(points: np.ndarray) -> np.ndarray:
+    """`arc_length` with segment lengths from np.hypot (may differ from it in the last bit)."""
+    return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
+
+
+def distinct_points(points: np.ndarray, min_step_m: float) -> np.ndarray:
+    """(P,) mask keeping the first point and every point more than ``min_step_m`` from its predecessor."""
+    return np.r_[True, segment_lengths(points) > min_step_m]
+
+
+def interpolate_at_arc_length(s_query, s: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Linear interpolation of per-point ``values`` (P, D) at arc lengths ``s_query`` (...): (..., D).
+
+    ``s`` (P,) is the arc length of each point (increasing); queries outside it take the end values.
+    """
+    return np.stack([np.interp(s_query, s, values[:, d]) for d in range(values.shape[1])], axis=-1)
+
+
+def resample_by_spacing(points: np.ndarray, spacing_m: float) -> np.ndarray:
+    """A (P, 2) polyline resampled evenly at about ``spacing_m`` (never more) by arc length, ends kept."""
+    points = points[distinct_points(points, 1e-9)]
+    if len(points) < 2:
+        return np.repeat(points[:1], 2, axis=0)
+    s = arc_length(points)
+    n = max(2, int(np.ceil(s[-1] / spacing_m)) + 1)
+    return interpolate_at_arc_length(np.linspace(0.0, s[-1], n), s, points)
+
+
+def resample_by_count(points: np.ndarray, num: int) -> np.ndarray:
+    """(num, 2) points evenly spaced by arc length along ``points`` (P, 2), ends kept (np.hypot arcs)."""
+    s = arc_length_hypot(points)
+    if s[-1] <= 0.0:
+        return np.repeat(points[:1], num, axis=0)
+    return interpolate_at_arc_length(np.linspace(0.0, s[-1], num), s, points)
+
+
+# ------------------------------------------------------------------ oriented boxes
 
 
 def box_corners(x, y, heading, length, width) -> np.ndarray:

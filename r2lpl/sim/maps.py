@@ -17,7 +17,7 @@ import scipy.spatial
 import shapely
 from PIL import Image, ImageDraw
 
-from r2lpl.sim import kernels, types
+from r2lpl.sim import geometry, kernels, types
 
 DEFAULT_LANE_WIDTH_M = 3.5
 SDF_MARGIN_M = 30.0  # raster extends this far beyond the drivable surface
@@ -87,23 +87,8 @@ class ReferencePath:
     def interpolate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points (..., 2) and headings (...) at arc lengths s, clamped to the path."""
         s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.s[-1])
-        x = np.interp(s, self.s, self.xy[:, 0])
-        y = np.interp(s, self.s, self.xy[:, 1])
         i = np.clip(np.searchsorted(self.s, s), 0, len(self.s) - 1)
-        return np.stack([x, y], axis=-1), self.heading[i]
-
-
-def resample_polyline(points: np.ndarray, spacing_m: float) -> np.ndarray:
-    """Resample a (P, 2) polyline every spacing_m by arc length (ends kept)."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    keep = np.r_[True, seg > 1e-9]
-    points = points[keep]
-    if len(points) < 2:
-        return np.repeat(points[:1], 2, axis=0)
-    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
-    n = max(2, int(np.ceil(s[-1] / spacing_m)) + 1)
-    t = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=1)
+        return geometry.interpolate_at_arc_length(s, self.s, self.xy), self.heading[i]
 
 
 def polyline_heading(points: np.ndarray) -> np.ndarray:
@@ -356,12 +341,11 @@ class RoadMap:
             pts.append(c); owner.append(np.full(len(c), i))
         raw = np.concatenate(pts)
         lane_of = np.concatenate(owner)
-        seg = np.linalg.norm(np.diff(raw, axis=0), axis=1)
-        keep = np.r_[True, seg > 1e-6]
+        keep = geometry.distinct_points(raw, 1e-6)
         raw, lane_of = raw[keep], lane_of[keep]
-        s_raw = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(raw, axis=0), axis=1))]
-        xy = resample_polyline(raw, REFERENCE_SPACING_M)
-        s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
+        s_raw = geometry.arc_length(raw)
+        xy = geometry.resample_by_spacing(raw, REFERENCE_SPACING_M)
+        s = geometry.arc_length(xy)
         li = lane_of[np.clip(np.searchsorted(s_raw, s, side="right") - 1, 0, len(lane_of) - 1)]
         return ReferencePath(xy=xy, heading=polyline_heading(xy), s=s, lane_index=li)
 

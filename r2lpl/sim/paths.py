@@ -25,7 +25,7 @@ import dataclasses
 
 import numpy as np
 
-from r2lpl.sim import kernels
+from r2lpl.sim import geometry, kernels
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import types
 
@@ -176,11 +176,11 @@ def _chain(road: maps_lib.RoadMap, seq: list[int]) -> tuple[np.ndarray, np.ndarr
         joint = float(np.linalg.norm(c[0] - pts[-1][-1])) if pts else 0.0  # 0 where lanes connect
         total += joint
         starts.append(total)
-        total += float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum())
+        total += float(geometry.segment_lengths(c).sum())
         pts.append(c[1:] if pts and joint < 1e-3 and len(c) > 1 else c)
     xy = np.concatenate(pts)
-    xy = xy[np.r_[True, np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-9]]
-    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
+    xy = xy[geometry.distinct_points(xy, 1e-9)]
+    s = geometry.arc_length(xy)
     return xy, s, np.array(starts)
 
 
@@ -208,7 +208,7 @@ def _resample(road: maps_lib.RoadMap, seq: list[int], xy: np.ndarray, s_raw: np.
         xy, s_raw = np.stack([xy[0], xy[0] + [spacing_m, 0.0]]), np.array([0.0, spacing_m])
     n = max(2, int(np.floor(s_raw[-1] / spacing_m + 1e-9)) + 1)
     q = np.arange(n) * spacing_m
-    x, y = np.interp(q, s_raw, xy[:, 0]), np.interp(q, s_raw, xy[:, 1])
+    x, y = (np.ascontiguousarray(v) for v in geometry.interpolate_at_arc_length(q, s_raw, xy).T)
     if q[-1] > s_raw[-1]:  # shorter than one spacing: continue along the last segment
         d = (xy[-1] - xy[-2]) / max(np.linalg.norm(xy[-1] - xy[-2]), 1e-9)
         x[-1], y[-1] = xy[0, 0] + q[-1] * d[0], xy[0, 1] + q[-1] * d[1]

@@ -42,7 +42,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from r2lpl.sim import collisions, idm as idm_lib, maps, metrics, paths as paths_lib
+from r2lpl.sim import collisions, geometry, idm as idm_lib, maps, metrics, paths as paths_lib
 from r2lpl.sim import planners, scorer, types
 from r2lpl.sim import controller as controller_lib
 
@@ -108,9 +108,9 @@ def offset_chain(chain: paths_lib.LaneChain, offset_m: float, spacing_m: float) 
     """The chain shifted sideways by offset_m (left +), resampled every spacing_m of its own arc."""
     tangent = chain.frame[:, 2:]
     xy = chain.frame[:, :2] + offset_m * np.stack([-tangent[:, 1], tangent[:, 0]], 1)
-    arc = np.maximum.accumulate(np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    arc = np.maximum.accumulate(geometry.arc_length_hypot(xy))
     q = np.arange(max(2, int(np.floor(arc[-1] / spacing_m + 1e-9)) + 1)) * spacing_m
-    frame = np.stack([np.interp(q, arc, col) for col in chain.frame.T], 1)
+    frame = geometry.interpolate_at_arc_length(q, arc, chain.frame)
     frame[:, 2:] /= np.maximum(np.linalg.norm(frame[:, 2:], axis=1, keepdims=True), 1e-12)
     nearest = np.clip(np.searchsorted(arc, q), 0, len(arc) - 1)
     centre_arc = np.arange(len(arc)) * spacing_m  # chain point k lies at arc k spacing

@@ -1,4 +1,5 @@
-"""Oriented-box geometry: corners, separating-axis overlap, front-edge test, first overlap time."""
+"""Plane geometry: polylines by arc length; oriented boxes (corners, separating-axis overlap,
+front-edge test, first overlap time)."""
 
 from __future__ import annotations
 
@@ -81,3 +82,37 @@ def test_first_overlap_time_equals_stepping_the_boxes() -> None:
     analytic = np.where(np.isfinite(lo) & (k * 0.1 <= hi + 1e-6), k * 0.1, np.inf)
     assert np.isfinite(first_step).mean() > 0.1
     np.testing.assert_allclose(analytic, first_step)
+
+
+# ------------------------------------------------------------------ polylines
+def test_arc_length_both_ways_agrees_with_a_plain_loop() -> None:
+    rng = np.random.default_rng(3)
+    pts = np.cumsum(rng.normal(size=(40, 2)), 0)
+    loop = [0.0]
+    for a, b in zip(pts[:-1], pts[1:]):
+        loop.append(loop[-1] + float(np.sqrt(((b - a) ** 2).sum())))
+    np.testing.assert_allclose(geometry.arc_length(pts), loop, rtol=1e-12)
+    np.testing.assert_allclose(geometry.arc_length_hypot(pts), loop, rtol=1e-12)
+
+
+def test_resample_by_spacing_keeps_the_ends_and_spaces_points_evenly() -> None:
+    pts = np.array([[0.0, 0.0], [0.0, 0.0], [3.0, 0.0], [3.0, 4.0]])  # a repeated point, 7 m long
+    out = geometry.resample_by_spacing(pts, 0.5)
+    assert len(out) == 15
+    np.testing.assert_allclose(out[[0, -1]], [[0, 0], [3, 4]])
+    np.testing.assert_allclose(np.diff(geometry.arc_length(out)), 0.5, atol=1e-12)
+    assert geometry.resample_by_spacing(np.array([[1.0, 2.0]]), 0.5).shape == (2, 2)
+
+
+def test_resample_by_count_gives_that_many_points_at_equal_arcs() -> None:
+    out = geometry.resample_by_count(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]), 5)
+    np.testing.assert_allclose(out, [[0, 0], [5, 0], [10, 0], [10, 5], [10, 10]], atol=1e-12)
+    np.testing.assert_allclose(geometry.resample_by_count(np.ones((3, 2)), 4), np.ones((4, 2)))
+
+
+def test_interpolate_at_arc_length_takes_any_query_shape_and_clamps() -> None:
+    values = np.array([[0.0, 0.0, 1.0], [2.0, 4.0, 1.0]])  # (P, D) = (2, 3)
+    out = geometry.interpolate_at_arc_length(np.array([[-1.0, 0.5], [1.0, 9.0]]), np.array([0.0, 1.0]), values)
+    assert out.shape == (2, 2, 3)
+    np.testing.assert_allclose(out[0, 1], [1.0, 2.0, 1.0])
+    np.testing.assert_allclose(out[[0, 1], [0, 1]], values)

@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from r2lpl.sim import types
+from r2lpl.sim import geometry, types
 from r2lpl.sim.importers import av2, common, scenarionet
 
 import importer_fixtures as fx
@@ -38,7 +38,7 @@ def reference_infer_neighbours(lanes, min_offset_m=2.0, max_offset_m=5.0, max_he
     out = list(lanes)
     for i in cand:
         line = lanes[i].centerline
-        mid = common.resample_polyline(line, 3)[1:2]  # (1, 2) point at half the arc length
+        mid = geometry.resample_by_count(line, 3)[1:2]  # (1, 2) point at half the arc length
         h_mid = common.project_to_polyline(mid, line)[1][0]
         best = {"left": (np.inf, None), "right": (np.inf, None)}
         for j in cand:

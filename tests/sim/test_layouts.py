@@ -13,7 +13,7 @@ import pytest
 import shapely
 
 from r2lpl.sim import format as fmt
-from r2lpl.sim import maps, types
+from r2lpl.sim import geometry, maps, types
 from r2lpl.sim import synthetic
 from r2lpl.sim.synthetic import curves, intersections, layouts
 
@@ -344,7 +344,7 @@ def _scenario_along(layout: layouts.Layout, route_name: str, speed_mps: float = 
                     dt: float = 0.1) -> types.Scenario:
     lanes = _lanes(layout)
     route = layout.routes[route_name]
-    path = maps.resample_polyline(np.concatenate([lanes[l].centerline for l in route]), 0.25)
+    path = geometry.resample_by_spacing(np.concatenate([lanes[l].centerline for l in route]), 0.25)
     s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
     t = np.arange(num_steps) * dt
     x, y = np.interp(speed_mps * t, s, path[:, 0]), np.interp(speed_mps * t, s, path[:, 1])

@@ -1,8 +1,8 @@
 """Shared helpers for the real-data importers (FORMAT.md).
 
 Errors a user causes with a bad source are ``SourceError`` (one line naming the file,
-the record and the field). The rest are pure geometry / time-series helpers: polyline
-resampling, lane-graph and neighbour inference, map matching of the logged ego drive to a
+the record and the field). The rest are pure geometry / time-series helpers (polylines by
+arc length come from sim/geometry.py): mid-lines of lane boundaries, lane-graph and neighbour inference, map matching of the logged ego drive to a
 route (a Viterbi pass over nearby lanes), resampling tracks to the 10 Hz grid and
 finite-difference velocities. Units: metres, seconds, radians.
 """
@@ -21,7 +21,7 @@ import scipy.sparse.csgraph
 import scipy.spatial
 import shapely
 
-from r2lpl.sim import types
+from r2lpl.sim import geometry, types
 
 DT_S = 0.1  # [s] every scenario we make is on this grid
 CURRENT_STEP = 20  # 2 s of history where the log is long enough
@@ -85,30 +85,17 @@ def polyline_xy(path, points, record: str, field: str, min_points: int = 2) -> n
     return arr
 
 
-def arc_length(points: np.ndarray) -> np.ndarray:
-    """(P,) cumulative arc length [m] of a (P, 2) polyline."""
-    return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
-
-
-def resample_polyline(points: np.ndarray, num: int) -> np.ndarray:
-    """(num, 2) points evenly spaced by arc length along ``points`` (P, 2)."""
-    s = arc_length(points)
-    if s[-1] <= 0.0:
-        return np.repeat(points[:1], num, axis=0)
-    q = np.linspace(0.0, s[-1], num)
-    return np.stack([np.interp(q, s, points[:, 0]), np.interp(q, s, points[:, 1])], axis=-1)
-
-
 def mid_line(left: np.ndarray, right: np.ndarray, spacing_m: float = 1.0) -> np.ndarray:
     """Centreline as the mean of both boundaries resampled to one point count by arc length."""
-    length = max(arc_length(left)[-1], arc_length(right)[-1])
+    length = max(geometry.arc_length_hypot(left)[-1], geometry.arc_length_hypot(right)[-1])
     num = max(len(left), len(right), int(np.ceil(length / spacing_m)) + 1, 2)
-    return 0.5 * (resample_polyline(left, num) + resample_polyline(right, num))
+    return 0.5 * (geometry.resample_by_count(left, num) + geometry.resample_by_count(right, num))
 
 
 def mean_separation(left: np.ndarray, right: np.ndarray) -> float:
     """Mean distance [m] between two boundaries resampled to 20 points (a lane width)."""
-    return float(np.mean(np.hypot(*(resample_polyline(left, 20) - resample_polyline(right, 20)).T)))
+    gap = geometry.resample_by_count(left, 20) - geometry.resample_by_count(right, 20)
+    return float(np.mean(np.hypot(*gap.T)))
 
 
 def project_to_polyline(points: np.ndarray, line: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -181,7 +168,7 @@ def infer_neighbours(lanes: list[types.Lane], min_offset_m: float = 2.0, max_off
     if not cand:
         return out
     lines = [lanes[i].centerline for i in cand]
-    mids = np.concatenate([resample_polyline(line, 3)[1:2] for line in lines])  # (C, 2) half the arc length
+    mids = np.concatenate([geometry.resample_by_count(line, 3)[1:2] for line in lines])  # (C, 2) half the arc length
     h_mid = np.array([project_to_polyline(m[None], line)[1][0] for m, line in zip(mids, lines)])
     tree = shapely.STRtree(shapely.linestrings(np.concatenate(lines),
                                                 indices=np.repeat(np.arange(len(lines)), [len(c) for c in lines])))

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from r2lpl.sim import geometry
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import paths as paths_lib
 from r2lpl.sim import types
@@ -213,7 +214,7 @@ class Batch:
             self.ped_ids.append([x.track_id for x in w.pedestrians])
             for j, x in enumerate(w.pedestrians):
                 wp = np.asarray(x.waypoints, np.float64)
-                arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))]
+                arc = geometry.arc_length(wp)
                 self.ped_exists[i, j] = True
                 self.ped_wp[i, j, :len(wp)] = wp
                 self.ped_wp[i, j, len(wp):] = wp[-1]

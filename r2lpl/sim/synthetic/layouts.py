@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import shapely
 
-from r2lpl.sim import types
+from r2lpl.sim import geometry, types
 from r2lpl.sim.synthetic.curves import (Curve, bezier, chain, clothoid, curve_speed_limit, join_curves,
                                         polygon_parts, strip_polygon)
 
@@ -264,7 +264,7 @@ def add_direction_routes(b: MapBuilder, road: Road, prefix: str = "") -> None:
 def crosswalk_across(b: MapBuilder, area_id: str, road: Road, s_m: float) -> str:
     """A crosswalk across the whole road at arc length s_m, reaching onto both sidewalks."""
     ref = road.reference
-    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(ref.xy, axis=0), axis=1))]
+    s = geometry.arc_length(ref.xy)
     i = int(np.clip(np.searchsorted(s, s_m), 0, len(s) - 1))
     xy, h = ref.xy[i], ref.heading[i]
     u, n = np.array([math.cos(h), math.sin(h)]), np.array([-math.sin(h), math.cos(h)])

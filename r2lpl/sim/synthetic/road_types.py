@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from r2lpl.sim import geometry
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import types
 from r2lpl.sim.synthetic import behaviour
@@ -338,8 +339,7 @@ def lane_change_reference(road: maps_lib.RoadMap, start: list[str], target: list
     normal = np.stack([-np.sin(h), np.cos(h)], -1)
     w = 1.0 - behaviour.quintic((tgt.s - s_from) / max(s_to - s_from, 1.0))[0]
     xy = tgt.xy + (w * lat_t)[:, None] * normal
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    s = np.r_[0.0, np.cumsum(seg)]
+    s = geometry.arc_length(xy)
     lane_src, _, _ = road.assign_lanes(xy, maps_lib.polyline_heading(xy))
     lane = np.where(w > 0.5, np.where(lane_src >= 0, lane_src, tgt.lane_index), tgt.lane_index)
     return maps_lib.ReferencePath(xy=xy, heading=maps_lib.polyline_heading(xy), s=s, lane_index=lane)

@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from r2lpl.sim import agents as agents_lib
+from r2lpl.sim import geometry
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import types
 from r2lpl.sim.synthetic import intersections, layouts
@@ -358,7 +359,7 @@ def populate(b: WorldBuilder, center: np.ndarray, radius_m: float, gap_mean_m: f
 
 def _lane_point(lane: types.Lane, s: float) -> tuple[np.ndarray, float]:
     c = lane.centerline
-    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
+    arc = geometry.arc_length(c)
     i = int(np.clip(np.searchsorted(arc, s) - 1, 0, len(c) - 2))
     f = (s - arc[i]) / max(arc[i + 1] - arc[i], 1e-9)
     d = c[i + 1] - c[i]

@@ -14,6 +14,7 @@ import math
 import numpy as np
 import shapely
 
+from r2lpl.sim import geometry
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import types
 
@@ -100,7 +101,7 @@ def _starting(d: Drive, turn: str) -> tuple[bool, str]:
     if not inside.any():
         return False, "ego never enters an intersection"
     enter = int(np.argmax(inside))
-    travel = np.r_[0.0, np.cumsum(np.hypot(np.diff(d.x), np.diff(d.y)))]
+    travel = geometry.arc_length_hypot(np.stack([d.x, d.y], -1))
     if travel[enter] > JUNCTION_AHEAD_M:
         return False, f"intersection {travel[enter]:.0f} m ahead"
     change = math.degrees(d.heading[-1] - d.heading[0])
