@@ -11,15 +11,14 @@ A `SampleSet` is a batch of such samples (axis S) stored as one .npz without pic
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
-import multiprocessing
 import os
 import pathlib
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from r2lpl import parallel
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import features as features_lib
 from r2lpl.model import io as io_lib
@@ -230,20 +229,8 @@ def expert_samples(scenario_set: types.ScenarioSet, library: anchors_lib.AnchorL
     chunks = runner.batches_by_map(scenario_set.scenarios, batch_size)
     args = [(c, {c[0].map_id: scenario_set.maps[c[0].map_id]}, library, feature_cfg, target_cfg, stride_steps)
             for c in chunks]
-    parts: list[SampleSet | None] = [None] * len(chunks)
-    if workers <= 1:
-        for i, a in enumerate(args):
-            parts[i] = _chunk_samples(*a)
-            if on_batch:
-                on_batch(len(chunks[i]))
-    else:
-        ctx = multiprocessing.get_context("fork")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futures = {pool.submit(_chunk_samples, *a): i for i, a in enumerate(args)}
-            for fut in concurrent.futures.as_completed(futures):
-                parts[futures[fut]] = fut.result()
-                if on_batch:
-                    on_batch(len(chunks[futures[fut]]))
+    done = (lambda i: on_batch(len(chunks[i]))) if on_batch else None
+    parts: list[SampleSet | None] = parallel.map_ordered(_chunk_samples, args, workers, on_done=done)
     kept = [p for p in parts if p is not None]
     if not kept:
         raise ValueError("no expert samples: the scenario set has no simulated steps")

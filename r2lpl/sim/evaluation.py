@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import json
-import multiprocessing
 import os
 import pathlib
 from typing import Callable, Sequence
@@ -14,7 +12,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from r2lpl import atomic
+from r2lpl import atomic, parallel
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import metrics as metrics_lib
 from r2lpl.sim import planners as planners_lib
@@ -110,23 +108,9 @@ def evaluate_set(scenario_set: types.ScenarioSet, planner_name: str,
         mcap_dir = str(mcap_dir)
         cfg = dataclasses.replace(cfg, record_plans=True)
     chunks = runner.batches_by_map(scenario_set.scenarios, batch_size)
-    tables: list[pa.Table | None] = [None] * len(chunks)
-    if workers <= 1:
-        for i, c in enumerate(chunks):
-            tables[i] = _simulate_chunk(c, {c[0].map_id: scenario_set.maps[c[0].map_id]}, planner_name, cfg,
-                                        mcap_dir)
-            if on_batch:
-                on_batch(len(c))
-    else:
-        ctx = multiprocessing.get_context("fork")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futures = {pool.submit(_simulate_chunk, c, {c[0].map_id: scenario_set.maps[c[0].map_id]},
-                                   planner_name, cfg, mcap_dir): i for i, c in enumerate(chunks)}
-            for fut in concurrent.futures.as_completed(futures):
-                i = futures[fut]
-                tables[i] = fut.result()
-                if on_batch:
-                    on_batch(len(chunks[i]))
+    jobs = [(c, {c[0].map_id: scenario_set.maps[c[0].map_id]}, planner_name, cfg, mcap_dir) for c in chunks]
+    done = (lambda i: on_batch(len(chunks[i]))) if on_batch else None
+    tables: list[pa.Table] = parallel.map_ordered(_simulate_chunk, jobs, workers, on_done=done)
     table = pa.concat_tables(tables) if tables else METRICS_SCHEMA.empty_table()
     order = {s.scenario_id: i for i, s in enumerate(scenario_set.scenarios)}
     idx = np.argsort([order[x] for x in table.column("scenario_id").to_pylist()], kind="stable")

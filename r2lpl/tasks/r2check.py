@@ -10,10 +10,8 @@ in mode "road" shows what the recoverability filter (Q > 0) adds over RoaD-style
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import json
-import multiprocessing
 import os
 import pathlib
 from typing import Any, Callable, Sequence
@@ -23,6 +21,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from r2lpl import parallel
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import samples as samples_lib
 from r2lpl.sim import controller as controller_lib
@@ -168,22 +167,13 @@ def r2check(scenarios: Sequence[types.Scenario], road_maps: dict, policy: Any, c
     """The R² check on a scenario set; ``policy`` a checkpoint path (needed for workers > 1) or
     an AnchorPolicy-like object. Chunks are the rollout's lockstep batches."""
     chunks = runner_lib.batches_by_map(scenarios, cfg.rollout.batch_size)
-    parts: list = [None] * len(chunks)
+    done = (lambda i: on_chunk(len(chunks[i]))) if on_chunk else None
     if workers > 1 and len(chunks) > 1 and isinstance(policy, (str, os.PathLike)):
-        ctx = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futs = {pool.submit(_chunk_worker, c, {c[0].map_id: road_maps[c[0].map_id].data}, str(policy), cfg): i
-                    for i, c in enumerate(chunks)}
-            for fut in concurrent.futures.as_completed(futs):
-                parts[futs[fut]] = fut.result()
-                if on_chunk:
-                    on_chunk(len(chunks[futs[fut]]))
+        jobs = [(c, {c[0].map_id: road_maps[c[0].map_id].data}, str(policy), cfg) for c in chunks]
+        parts: list = parallel.map_ordered(_chunk_worker, jobs, workers, start_method="spawn", on_done=done)
     else:
         policy = rollout_lib.load_policy(policy)
-        for i, c in enumerate(chunks):
-            parts[i] = check_chunk(c, road_maps, policy, cfg)
-            if on_chunk:
-                on_chunk(len(c))
+        parts = parallel.map_ordered(check_chunk, [(c, road_maps, policy, cfg) for c in chunks], on_done=done)
     for i, p in enumerate(parts):  # batch numbers across chunks
         ev = p[1]
         parts[i] = (p[0], ev.set_column(ev.schema.get_field_index("batch_index"), ev.schema.field("batch_index"),

@@ -20,12 +20,11 @@ batch each) that worker processes run in any order: the set is byte-identical fo
 from __future__ import annotations
 
 import collections
-import concurrent.futures
 import dataclasses
-import multiprocessing
 import time
 from typing import Callable
 
+from r2lpl import parallel
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import types
 from r2lpl.sim.synthetic import layouts, world
@@ -155,10 +154,8 @@ def build_maps(catalog_seeds: tuple[int, ...], workers: int = 1) -> None:
     """Every catalog map of the split as a RoadMap in this process (in parallel with workers > 1)."""
     keys = [(s, n) for s in catalog_seeds for n in layouts.CATALOG_MAP_IDS if (s, n) not in world._ENTRIES]
     if workers > 1 and len(keys) > 1:
-        ctx = multiprocessing.get_context("fork")
-        with concurrent.futures.ProcessPoolExecutor(min(workers, len(keys)), mp_context=ctx) as pool:
-            for key, entry in zip(keys, pool.map(_build_entry, keys)):
-                world._ENTRIES[key] = entry
+        entries = parallel.map_ordered(_build_entry, [(k,) for k in keys], min(workers, len(keys)))
+        world._ENTRIES.update(zip(keys, entries))
     for key in keys:
         entry = world.map_entry(*key)
         maps_lib.metric_lane_grid(entry.road)  # lazily built caches, before workers fork
@@ -191,21 +188,9 @@ def generate_split_with_report(name: str, num: int | None = None, seed: int = 0,
     if workers > 1:  # built once before the workers fork; a single process builds what it uses
         build_maps(tuple(catalog_seeds), workers)
     chunks = _chunks(cand, chunk_size)
-    results: list[_ChunkResult | None] = [None] * len(chunks)
     args = [(name, seed, work, tuple(catalog_seeds), score_planner) for work in chunks]
-    if workers <= 1:
-        for i, a in enumerate(args):
-            results[i] = _run_chunk(*a)
-            if on_progress:
-                on_progress(len(a[2]))
-    else:
-        ctx = multiprocessing.get_context("fork")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-            futures = {pool.submit(_run_chunk, *a): i for i, a in enumerate(args)}
-            for fut in concurrent.futures.as_completed(futures):
-                results[futures[fut]] = fut.result()
-                if on_progress:
-                    on_progress(len(args[futures[fut]][2]))
+    done = (lambda i: on_progress(len(chunks[i]))) if on_progress else None
+    results: list[_ChunkResult] = parallel.map_ordered(_run_chunk, args, workers, on_done=done)
     report = SplitReport(name, seed, {}, dict(cand), *({t: 0 for t in wanted} for _ in range(4)))
     by_type: dict[str, list[tuple[int, types.Scenario, float | None]]] = collections.defaultdict(list)
     for r in results:
