@@ -8,12 +8,20 @@ A file holds two views of one ``DriveLog``:
   (one cube per object per step, entity id = track id, lifetime one step), ``/plan`` (the
   planned trajectory of each step), ``/traffic_lights`` (when a state changes) and ``/tf``
   (``foxglove.FrameTransforms`` map → ego, so a panel can follow the ego);
-- the attachment ``drive.arrays`` (media type ``application/x-r2lpl-drive-arrays``):
-  every array of the log, bytes as written, so ``read_drive`` is an exact round trip.
+- the attachment ``drive.arrays``: every array of the log, values as written, so
+  ``read_drive`` is an exact round trip. It is an Arrow IPC file (media type
+  ``application/vnd.apache.arrow.file``, zstd-compressed buffers) of one row: each array a
+  column of nested lists, one level per axis, its exact shape in the field metadata
+  ``r2lpl.shape``; the map's ragged polylines and triangles a list (one per lane or
+  polygon) of lists of fixed-size point lists; the id lists ``list<string>``; the scalar
+  header JSON in the schema metadata ``r2lpl.drive``. Any Arrow reader opens it
+  (``pyarrow.ipc.open_file``); docs/foxglove.md lists the columns.
 
+Format version 2 (this one) replaced version 1's own container (magic bytes, JSON offsets,
+crc32, zstd); a version 1 file is refused with a message saying to export the drive again.
 Log and publish times are the sim clock (``times_s`` in ns from the scenario's step 0),
 and every writer option is fixed, so one log always gives the same bytes.
-Depends on numpy, mcap (with zstandard) and protobuf only (no r2lpl module).
+Depends on numpy, pyarrow, mcap and protobuf only (no r2lpl module but `r2lpl.atomic`).
 """
 
 from __future__ import annotations
@@ -23,11 +31,12 @@ import io
 import json
 import os
 import pathlib
-import struct
 import zlib
 
 import numpy as np
-import zstandard
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.ipc
 from foxglove_schemas_protobuf import Color_pb2, CubePrimitive_pb2, FrameTransform_pb2
 from foxglove_schemas_protobuf import FrameTransforms_pb2, LinePrimitive_pb2, Pose_pb2, Quaternion_pb2
 from foxglove_schemas_protobuf import SceneEntity_pb2, SceneUpdate_pb2, TriangleListPrimitive_pb2
@@ -41,11 +50,13 @@ from mcap_protobuf import schema as mcap_schema
 from r2lpl import atomic
 
 FORMAT = "r2lpl.drive"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 FRAME = "map"
 ARRAYS_ATTACHMENT = "drive.arrays"
-ARRAYS_MEDIA_TYPE = "application/x-r2lpl-drive-arrays"
-_ARRAYS_MAGIC = b"R2LPLDRV"
+ARRAYS_MEDIA_TYPE = "application/vnd.apache.arrow.file"
+_V1_ARRAYS_MAGIC = b"R2LPLDRV"  # how a version-1 attachment (our own container) began
+_HEADER_KEY = b"r2lpl.drive"  # schema metadata: the header JSON
+_SHAPE_KEY = b"r2lpl.shape"  # field metadata of a dense array: its shape as JSON
 _LIBRARY = f"r2lpl.storage.mcap_log/{FORMAT_VERSION}"  # fixed: no library versions in the bytes
 _CHUNK_SIZE = 256 * 1024  # [bytes] uncompressed; fixed so that chunking is reproducible
 PLAN_LINE_POINTS = 20  # poses of a plan drawn on /plan (the arrays keep all of them)
@@ -301,47 +312,103 @@ def _validate(log: DriveLog) -> None:
         raise DriveLogError("map: lane_ids, centerlines and boundaries differ in length")
 
 
+_ARROW_TYPES = {"<f8": pa.float64(), "<f4": pa.float32(), "|b1": pa.bool_(), "|i1": pa.int8(), "<i8": pa.int64()}
+_NUMPY_DTYPES = {t: np.dtype(d) for d, t in _ARROW_TYPES.items()}
+_STRING_LISTS = {"agent_ids": "agent_ids", "lane_ids": "map.lane_ids", "polygon_kinds": "map.polygon_kinds"}
+
+
+def _one_row(level: pa.Array, sizes: list[tuple[int, int]]) -> pa.Array:
+    """Wrap ``level`` in list levels, innermost first: (length of each list, number of lists);
+    the last level has one list, the row."""
+    for size, count in sizes:
+        level = pa.ListArray.from_arrays(pa.array(np.arange(count + 1, dtype=np.int32) * size, pa.int32()), level)
+    return level
+
+
+def _dense_column(a: np.ndarray) -> tuple[pa.Array, dict[bytes, bytes]]:
+    """An array of shape (s0, …, sk) as one row of k+1 nested lists (a 0-d array as one list
+    level), with its field metadata."""
+    shape = a.shape or (1,)
+    values = pa.array(np.ascontiguousarray(a).reshape(-1), type=_ARROW_TYPES[a.dtype.str])
+    levels = [(shape[i], int(np.prod(shape[:i], dtype=np.int64))) for i in reversed(range(len(shape)))]
+    return _one_row(values, levels), {_SHAPE_KEY: json.dumps(list(a.shape)).encode()}
+
+
+def _ragged_column(points: np.ndarray, offsets: np.ndarray) -> pa.Array:
+    """Parts (P_i, W) given as stacked points + offsets: one row, a list of parts, each a list of
+    fixed-size (W) lists."""
+    width = points.shape[1]
+    values = pa.array(np.ascontiguousarray(points).reshape(-1), type=_ARROW_TYPES[points.dtype.str])
+    parts = pa.ListArray.from_arrays(pa.array(offsets.astype(np.int32), pa.int32()),
+                                     pa.FixedSizeListArray.from_arrays(values, width))
+    return _one_row(parts, [(len(offsets) - 1, 1)])
+
+
 def _pack_arrays(header: dict, arrays: dict[str, np.ndarray]) -> bytes:
-    """magic, u32 version, u32 header length, JSON header (8-aligned), then the zstd-compressed
-    payload: each array's bytes (C order, little-endian, 8-aligned) at the offset its header
-    entry names."""
-    table, blobs, offset = [], [], 0
-    for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
-        data = a.tobytes()
-        table.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset,
-                      "nbytes": len(data)})
-        pad = -len(data) % 8
-        blobs.append(data + b"\0" * pad)
-        offset += len(data) + pad
-    payload = b"".join(blobs)
-    meta = dict(header, format=FORMAT, version=FORMAT_VERSION, arrays=table, codec="zstd",
-                payload_bytes=len(payload), payload_crc32=zlib.crc32(payload))
-    payload = zstandard.ZstdCompressor(level=_ARRAYS_ZSTD_LEVEL).compress(payload)
-    text = json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
-    return _ARRAYS_MAGIC + struct.pack("<II", FORMAT_VERSION, len(text)) + text + payload
+    """The Arrow IPC file of one drive's arrays (module docstring): one row, sorted columns."""
+    meta = {k: v for k, v in header.items() if k not in _STRING_LISTS}
+    columns = {name: (pa.array([list(header[key])], pa.list_(pa.string())), None)
+               for key, name in _STRING_LISTS.items()}
+    for name, a in arrays.items():
+        if name.endswith(".offsets"):
+            continue
+        if name.endswith(".points"):
+            base = name[:-len(".points")]
+            columns[base] = (_ragged_column(a, arrays[f"{base}.offsets"]), None)
+        else:
+            columns[name] = _dense_column(a)
+    names = sorted(columns)
+    schema = pa.schema([pa.field(n, columns[n][0].type, nullable=False, metadata=columns[n][1]) for n in names],
+                       metadata={_HEADER_KEY: json.dumps(dict(meta, format=FORMAT, version=FORMAT_VERSION),
+                                                         sort_keys=True, separators=(",", ":")).encode()})
+    table = pa.Table.from_arrays([columns[n][0] for n in names], schema=schema)
+    sink = pa.BufferOutputStream()
+    options = pa.ipc.IpcWriteOptions(compression=pa.Codec("zstd", compression_level=_ARRAYS_ZSTD_LEVEL),
+                                     use_threads=False)
+    with pa.ipc.new_file(sink, schema, options=options) as writer:
+        writer.write_table(table)
+    return sink.getvalue().to_pybytes()
+
+
+def _numpy(values: pa.Array, name: str) -> np.ndarray:
+    if values.type not in _NUMPY_DTYPES:
+        raise ValueError(f"column {name}: values of type {values.type}, "
+                         "not one of float64, float32, bool, int8, int64")
+    return values.to_numpy(zero_copy_only=False).astype(_NUMPY_DTYPES[values.type], copy=True)
 
 
 def _unpack_arrays(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
-    if data[:8] != _ARRAYS_MAGIC or len(data) < 16:
-        raise ValueError(f"attachment {ARRAYS_ATTACHMENT} does not start with {_ARRAYS_MAGIC!r}")
-    version, n = struct.unpack("<II", data[8:16])
-    if version != FORMAT_VERSION:
-        raise ValueError(f"drive arrays version {version}, this code reads {FORMAT_VERSION}")
-    header = json.loads(data[16:16 + n])
-    try:
-        payload = zstandard.ZstdDecompressor().decompress(data[16 + n:], max_output_size=header["payload_bytes"])
-    except zstandard.ZstdError as e:
-        raise ValueError(f"attachment {ARRAYS_ATTACHMENT}: cannot decompress ({e})") from None
-    if len(payload) != header["payload_bytes"] or zlib.crc32(payload) != header["payload_crc32"]:
-        raise ValueError(f"attachment {ARRAYS_ATTACHMENT}: checksum mismatch")
-    arrays = {}
-    for e in header.pop("arrays"):
-        if e["dtype"] not in _ALLOWED_DTYPES or e["offset"] + e["nbytes"] > len(payload):
-            raise ValueError(f"array {e['name']}: bad dtype or extent")
-        raw = payload[e["offset"]:e["offset"] + e["nbytes"]]
-        arrays[e["name"]] = np.frombuffer(raw, dtype=np.dtype(e["dtype"])).reshape(e["shape"]).copy()
+    """Header and flat arrays (ragged parts as ``.points`` + ``.offsets``) of `_pack_arrays`' bytes."""
+    table = pa.ipc.open_file(pa.py_buffer(data)).read_all()
+    table.validate(full=True)
+    if table.num_rows != 1:
+        raise ValueError(f"{table.num_rows} rows, expected 1")
+    header = json.loads((table.schema.metadata or {}).get(_HEADER_KEY, b"{}"))
+    if header.get("version") != FORMAT_VERSION:
+        raise ValueError(f"drive arrays version {header.get('version')}, this code reads {FORMAT_VERSION}")
+    arrays: dict[str, np.ndarray] = {}
+    for field, column in zip(table.schema, table.columns):
+        level = column.combine_chunks()
+        if field.name in _STRING_LISTS.values():
+            key = next(k for k, v in _STRING_LISTS.items() if v == field.name)
+            header[key] = level.flatten().to_pylist()
+        elif field.metadata and _SHAPE_KEY in field.metadata:  # dense: check each level's lengths
+            shape = json.loads(field.metadata[_SHAPE_KEY])
+            for size in shape or [1]:
+                if not pa.types.is_list(level.type) or (len(level) and pc.any(pc.not_equal(
+                        pc.list_value_length(level), size)).as_py()):
+                    raise ValueError(f"column {field.name}: lists do not match its shape {shape}")
+                level = level.flatten()
+            arrays[field.name] = _numpy(level, field.name).reshape(shape)
+        else:  # ragged: one row of parts of fixed-size points
+            parts = level.flatten()
+            if not (pa.types.is_list(parts.type) and pa.types.is_fixed_size_list(parts.type.value_type)):
+                raise ValueError(f"column {field.name}: type {field.type}, expected list<list<fixed_size_list>>")
+            offsets = parts.offsets.to_numpy().astype(np.int64)
+            points = parts.flatten()
+            arrays[f"{field.name}.offsets"] = offsets - offsets[0]
+            arrays[f"{field.name}.points"] = _numpy(points.flatten(), field.name).reshape(
+                len(points), points.type.list_size)
     return header, arrays
 
 
@@ -551,12 +618,16 @@ def read_drive(path: str | os.PathLike) -> DriveLog:
     if attachment is None:
         raise DriveLogError(f"{path}: MCAP file without the {ARRAYS_ATTACHMENT!r} attachment: "
                             "not a drive log written by r2lpl's write_drive")
+    if bytes(attachment.data[:len(_V1_ARRAYS_MAGIC)]) == _V1_ARRAYS_MAGIC:
+        raise DriveLogError(f"{path}: drive log format version 1, which this r2lpl no longer reads "
+                            f"(version {FORMAT_VERSION} keeps the arrays as Arrow IPC); export the drive "
+                            "again (r2lpl evaluate ... --mcap-dir DIR)")
     try:
         header, arrays = _unpack_arrays(bytes(attachment.data))
         if header.get("format") != FORMAT:
             raise ValueError(f"format {header.get('format')!r}, expected {FORMAT!r}")
         log = _unflatten(header, arrays)
         _validate(log)
-    except (ValueError, KeyError, TypeError) as e:
+    except (ValueError, KeyError, TypeError, pa.ArrowException) as e:
         raise DriveLogError(f"{path}: bad {ARRAYS_ATTACHMENT} attachment ({e}); write it again") from None
     return log

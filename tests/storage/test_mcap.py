@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 import numpy as np
+import pyarrow
+import pyarrow.ipc
 import pytest
 import shapely
 from mcap import reader as mcap_reader
@@ -155,6 +158,48 @@ def test_an_inconsistent_log_is_refused_before_writing(tmp_path) -> None:
     with pytest.raises(mcap_log.DriveLogError, match="ego_speed_mps"):
         mcap_log.write_drive(tmp_path / "d.mcap", bad)
     assert not (tmp_path / "d.mcap").exists()
+
+
+def _attachment(path: pathlib.Path):
+    with open(path, "rb") as f:
+        (att,) = [a for a in mcap_reader.make_reader(f).iter_attachments() if a.name == mcap_log.ARRAYS_ATTACHMENT]
+    return att
+
+
+def test_the_arrays_attachment_opens_with_plain_pyarrow(tmp_path) -> None:
+    log = _log()
+    att = _attachment(mcap_log.write_drive(tmp_path / "d.mcap", log))
+    assert att.media_type == "application/vnd.apache.arrow.file"
+    table = pyarrow.ipc.open_file(pyarrow.py_buffer(att.data)).read_all()  # no r2lpl code from here on
+    assert table.num_rows == 1
+    header = json.loads(table.schema.metadata[b"r2lpl.drive"])
+    assert header["format"] == "r2lpl.drive" and header["version"] == 2 and header["scenario_id"] == "drive-0"
+    row = table.to_pylist()[0]
+    assert row["agents.x"] == log.agents.x.tolist() and row["agents.valid"] == log.agents.valid.tolist()
+    assert row["plan_poses"] == log.plan_poses.tolist() and row["ego_speed_mps"] == log.ego_speed_mps.tolist()
+    assert row["agent_ids"] == log.agent_ids and row["map.lane_ids"] == ["a", "b"]
+    assert row["map.centerlines"] == [c.tolist() for c in log.map.centerlines]
+    assert row["map.left_boundaries"][1] == []  # ragged: a lane without a boundary
+    assert row["map.polygon_triangles"] == [t.tolist() for t in log.map.polygon_triangles]
+    assert table.schema.field("ego_speed_mps").type == pyarrow.list_(pyarrow.float32())
+    assert json.loads(table.schema.field("agents.x").metadata[b"r2lpl.shape"]) == [3, 12]
+
+
+def test_a_log_without_agents_lanes_or_steps_round_trips(tmp_path) -> None:
+    import dataclasses
+
+    log = dataclasses.replace(_log(t=0, n=0, h=0), map=mcap_log.MapLayers.empty(), light_lanes=np.zeros(0, np.int64),
+                              light_states=np.zeros((0, 0), np.int8))
+    _assert_same(log, mcap_log.read_drive(mcap_log.write_drive(tmp_path / "d.mcap", log)))
+
+
+def test_a_version_1_log_is_refused_with_the_fix(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(mcap_log, "_pack_arrays", lambda header, arrays: b"R2LPLDRV" + bytes(8))
+    path = mcap_log.write_drive(tmp_path / "old.mcap", _log())
+    with pytest.raises(mcap_log.DriveLogError) as err:
+        mcap_log.read_drive(path)
+    msg = str(err.value)
+    assert str(path) in msg and "version 1" in msg and "export the drive again" in msg and "\n" not in msg
 
 
 @pytest.fixture(scope="module")
