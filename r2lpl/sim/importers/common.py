@@ -169,31 +169,36 @@ def infer_neighbours(lanes: list[types.Lane], min_offset_m: float = 2.0, max_off
         return out
     lines = [lanes[i].centerline for i in cand]
     mids = np.concatenate([geometry.resample_by_count(line, 3)[1:2] for line in lines])  # (C, 2) half the arc length
-    h_mid = np.array([project_to_polyline(m[None], line)[1][0] for m, line in zip(mids, lines)])
     tree = shapely.STRtree(shapely.linestrings(np.concatenate(lines),
-                                                indices=np.repeat(np.arange(len(lines)), [len(c) for c in lines])))
+                                               indices=np.repeat(np.arange(len(lines)), [len(c) for c in lines])))
     q, t = tree.query(shapely.points(mids), predicate="dwithin", distance=max_offset_m + _INDEX_SLACK_M)
-    q, t = q[q != t], t[q != t]  # (M,) pairs: the midpoint of cand[q] beside the centreline of cand[t]
-    rows = []  # (q, t, dist, right) of the accepted pairs
-    for k in np.unique(t):  # one projection per other lane, of every midpoint near it
-        sel = q[t == k]
-        other, mid = lines[k], mids[sel]  # (P, 2), (K, 2)
-        vertex = np.min(np.hypot(other[None, :, 0] - mid[:, None, 0], other[None, :, 1] - mid[:, None, 1]), 1)
-        dist, head, lat = project_to_polyline(mid, other)
-        # beside, not beyond either end of the other lane
-        near_end = np.minimum(np.hypot(other[0, 0] - mid[:, 0], other[0, 1] - mid[:, 1]),
-                              np.hypot(other[-1, 0] - mid[:, 0], other[-1, 1] - mid[:, 1]))
-        ok = ((vertex <= max_offset_m + 50.0) & (min_offset_m <= dist) & (dist <= max_offset_m)
-              & (near_end > dist + 1e-6) & (angle_diff(head, h_mid[sel]) <= max_heading_diff_rad))
-        rows.extend(zip(sel[ok].tolist(), [int(k)] * int(ok.sum()), dist[ok].tolist(), (lat[ok] > 0).tolist()))
-    best: dict[tuple[int, bool], tuple[float, int]] = {}  # (lane, right) -> (dist, other): nearest, then first
-    for i, k, d, right in rows:  # the other lane lies on the side opposite to lat's sign
-        if (i, right) not in best or (d, k) < best[(i, right)]:
-            best[(i, right)] = (d, k)
-    for c, i in enumerate(cand):
-        left, right = best.get((c, False)), best.get((c, True))
-        out[i] = dataclasses.replace(lanes[i], left_neighbor=lanes[cand[left[1]]].lane_id if left else None,
-                                     right_neighbor=lanes[cand[right[1]]].lane_id if right else None)
+    order = np.lexsort((q, t))  # (M,) pairs grouped by lane t: the midpoint of lane q beside lane t
+    q, t = q[order], t[order]
+    dist, head, lat, vertex, near_end = (np.empty(len(q)) for _ in range(5))
+    begin = np.flatnonzero(np.r_[True, t[1:] != t[:-1]])
+    for a, b in zip(begin, np.r_[begin[1:], len(t)]):  # one projection per lane, of every midpoint near it
+        other, mid = lines[t[a]], mids[q[a:b]]  # (P, 2), (K, 2)
+        dist[a:b], head[a:b], lat[a:b] = project_to_polyline(mid, other)
+        vertex[a:b] = np.min(np.hypot(other[None, :, 0] - mid[:, None, 0], other[None, :, 1] - mid[:, None, 1]), 1)
+        near_end[a:b] = np.minimum(np.hypot(other[0, 0] - mid[:, 0], other[0, 1] - mid[:, 1]),
+                                   np.hypot(other[-1, 0] - mid[:, 0], other[-1, 1] - mid[:, 1]))
+    own = q == t  # every midpoint lies on its own lane: the heading there
+    assert own.sum() == len(lines)
+    h_mid = np.empty(len(lines))
+    h_mid[q[own]] = head[own]
+    ok = (~own & (vertex <= max_offset_m + 50.0) & (min_offset_m <= dist) & (dist <= max_offset_m)
+          & (near_end > dist + 1e-6)  # beside, not beyond either end of the other lane
+          & (angle_diff(head, h_mid[q]) <= max_heading_diff_rad))
+    i, k, d, right = q[ok], t[ok], dist[ok], (lat[ok] > 0).astype(np.int64)  # lat > 0: the other is right
+    order = np.lexsort((k, d, right, i))  # per lane and side: the nearest, then the first in lane order
+    i, k, right = i[order], k[order], right[order]
+    first = np.ones(len(i), dtype=bool)
+    first[1:] = (i[1:] != i[:-1]) | (right[1:] != right[:-1])
+    neighbour = np.full((len(lines), 2), -1)  # (C, [left, right]) index into cand
+    neighbour[i[first], right[first]] = k[first]
+    for c, idx in enumerate(cand):
+        left, right_ = (lanes[cand[n]].lane_id if n >= 0 else None for n in neighbour[c])
+        out[idx] = dataclasses.replace(lanes[idx], left_neighbor=left, right_neighbor=right_)
     return out
 
 
