@@ -133,7 +133,8 @@ def test_hand_made_fixtures_give_the_reference_graph():
                                _lane("oncoming", [[30, -3.5], [0, -3.5]])])
     assert lanes[0].left_neighbor == "left"
     # a long segment whose vertices are all > 55 m from the midpoint is no neighbour (the rule's prefilter)
-    assert assert_same_graph([_lane("m", [[0, 0], [20, 0]]), _lane("far", [[-100, 3], [200, 3]])])[0].left_neighbor is None
+    far = assert_same_graph([_lane("m", [[0, 0], [20, 0]]), _lane("far", [[-100, 3], [200, 3]])])
+    assert far[0].left_neighbor is None
     # (the all-pairs rule failed on a map without lanes; the indexed one returns none)
     assert common.assign_roadblocks(common.infer_neighbours(common.infer_lane_graph([]))) == []
 

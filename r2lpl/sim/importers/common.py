@@ -2,8 +2,9 @@
 
 Errors a user causes with a bad source are ``SourceError`` (one line naming the file,
 the record and the field). The rest are pure geometry / time-series helpers (polylines by
-arc length come from sim/geometry.py): mid-lines of lane boundaries, lane-graph and neighbour inference, map matching of the logged ego drive to a
-route (a Viterbi pass over nearby lanes), resampling tracks to the 10 Hz grid and
+arc length come from sim/geometry.py): mid-lines of lane boundaries, lane-graph and
+neighbour inference over a spatial index, map matching of the logged ego drive to a route
+(a Viterbi pass over nearby lanes), resampling tracks to the 10 Hz grid and
 finite-difference velocities. Units: metres, seconds, radians.
 """
 
