@@ -11,8 +11,8 @@ A file holds two views of one ``DriveLog``:
 - the attachment ``drive.arrays``: every array of the log, values as written, so
   ``read_drive`` is an exact round trip. It is an Arrow IPC file (media type
   ``application/vnd.apache.arrow.file``, zstd-compressed buffers) of one row: each array a
-  column of nested lists, one level per axis, its exact shape in the field metadata
-  ``r2lpl.shape``; the map's ragged polylines and triangles a list (one per lane or
+  column of nested lists, one level per axis (fixed-size below the first), its exact shape
+  in the field metadata ``r2lpl.shape``; the map's ragged polylines and triangles a list (one per lane or
   polygon) of lists of fixed-size point lists; the id lists ``list<string>``; the scalar
   header JSON in the schema metadata ``r2lpl.drive``. Any Arrow reader opens it
   (``pyarrow.ipc.open_file``); docs/foxglove.md lists the columns.
@@ -326,12 +326,15 @@ def _one_row(level: pa.Array, sizes: list[tuple[int, int]]) -> pa.Array:
 
 
 def _dense_column(a: np.ndarray) -> tuple[pa.Array, dict[bytes, bytes]]:
-    """An array of shape (s0, …, sk) as one row of k+1 nested lists (a 0-d array as one list
-    level), with its field metadata."""
+    """An array of shape (s0, …, sk) as one row: a list of s0 items, each a fixed-size list of
+    s1 items, and so on (a list where an inner length is 0, which Arrow's fixed-size lists do
+    not allow; a 0-d array as a list of one), with its field metadata."""
     shape = a.shape or (1,)
-    values = pa.array(np.ascontiguousarray(a).reshape(-1), type=_ARROW_TYPES[a.dtype.str])
-    levels = [(shape[i], int(np.prod(shape[:i], dtype=np.int64))) for i in reversed(range(len(shape)))]
-    return _one_row(values, levels), {_SHAPE_KEY: json.dumps(list(a.shape)).encode()}
+    level = pa.array(np.ascontiguousarray(a).reshape(-1), type=_ARROW_TYPES[a.dtype.str])
+    for i in reversed(range(1, len(shape))):
+        level = (pa.FixedSizeListArray.from_arrays(level, shape[i]) if shape[i] else
+                 _one_row(level, [(0, int(np.prod(shape[:i], dtype=np.int64)))]))
+    return _one_row(level, [(shape[0], 1)]), {_SHAPE_KEY: json.dumps(list(a.shape)).encode()}
 
 
 def _ragged_column(points: np.ndarray, offsets: np.ndarray) -> pa.Array:
@@ -395,8 +398,12 @@ def _unpack_arrays(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
         elif field.metadata and _SHAPE_KEY in field.metadata:  # dense: check each level's lengths
             shape = json.loads(field.metadata[_SHAPE_KEY])
             for size in shape or [1]:
-                if not pa.types.is_list(level.type) or (len(level) and pc.any(pc.not_equal(
-                        pc.list_value_length(level), size)).as_py()):
+                if pa.types.is_fixed_size_list(level.type):
+                    fits = level.type.list_size == size
+                else:
+                    fits = pa.types.is_list(level.type) and not (len(level) and pc.any(pc.not_equal(
+                        pc.list_value_length(level), size)).as_py())
+                if not fits:
                     raise ValueError(f"column {field.name}: lists do not match its shape {shape}")
                 level = level.flatten()
             arrays[field.name] = _numpy(level, field.name).reshape(shape)

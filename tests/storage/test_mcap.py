@@ -182,6 +182,7 @@ def test_the_arrays_attachment_opens_with_plain_pyarrow(tmp_path) -> None:
     assert row["map.left_boundaries"][1] == []  # ragged: a lane without a boundary
     assert row["map.polygon_triangles"] == [t.tolist() for t in log.map.polygon_triangles]
     assert table.schema.field("ego_speed_mps").type == pyarrow.list_(pyarrow.float32())
+    assert table.schema.field("agents.x").type == pyarrow.list_(pyarrow.list_(pyarrow.float64(), 12))
     assert json.loads(table.schema.field("agents.x").metadata[b"r2lpl.shape"]) == [3, 12]
 
 
