@@ -21,7 +21,6 @@ import pyarrow.parquet as pq
 from r2lpl import atomic
 
 TMP_SUFFIX = atomic.TMP_SUFFIX
-_HASH_CHUNK_BYTES = 1 << 20
 # A part of a relative path: no separators, no leading dot (keeps '..' and hidden tmp names out).
 _PART = re.compile(r"^[A-Za-z0-9_=+][A-Za-z0-9_.=+\-]*$")
 
@@ -41,11 +40,8 @@ class StoreError(ValueError):
 
 
 def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        while chunk := f.read(_HASH_CHUNK_BYTES):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 class Store:

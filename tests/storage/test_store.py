@@ -43,6 +43,13 @@ def test_write_parquet_records_the_files_sha256_rows_and_bytes(tmp_path) -> None
     assert (g.rows, g.bytes, g.sha256) == (None, 3, hashlib.sha256(b"abc").hexdigest())
 
 
+def test_sha256_file_reads_a_file_of_several_buffers_whole(tmp_path) -> None:
+    data = os.urandom(3 << 20) + b"tail"  # past any read buffer
+    for name, content in (("big.bin", data), ("empty.bin", b"")):
+        (tmp_path / name).write_bytes(content)
+        assert store_lib.sha256_file(tmp_path / name) == hashlib.sha256(content).hexdigest()
+
+
 def test_a_crash_mid_write_leaves_no_tmp_and_no_target(tmp_path) -> None:
     store = store_lib.Store(tmp_path)
 
