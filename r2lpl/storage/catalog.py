@@ -20,6 +20,7 @@ import contextlib
 import csv
 import dataclasses
 import datetime
+import functools
 import glob
 import io
 import json
@@ -378,11 +379,11 @@ class Catalog:
                     raise ReadOnlyQueryError(
                         f"read-only: {kind} statements are refused; only queries run here "
                         "(SELECT, WITH, FROM, DESCRIBE, SHOW, SUMMARIZE, EXPLAIN)")
-        # Attach only what the text names: a long query over Parquet views then does not hold
-        # the catalog file's lock (writers would wait). No view named = SHOW TABLES and the like.
-        views = [v for v in VIEWS if _mentions(sql, v)] or list(VIEWS)
-        attach = any(_mentions(sql, t) for t in CATALOG_TABLES) or len(views) == len(VIEWS) \
-            or _mentions(sql, ALIAS)
+        names = table_names(statements)
+        # Attach only what the query reads: a long query over Parquet views then does not hold
+        # the catalog file's lock (writers would wait). No view read = SHOW TABLES and the like.
+        views = [v for v in VIEWS if names is not None and v in names] or list(VIEWS)
+        attach = names is None or len(views) == len(VIEWS) or any(t in names for t in CATALOG_TABLES)
         try:
             with self._session(read_only=read_only, attach=attach, views=views) as cur:
                 if attach:
@@ -531,8 +532,61 @@ class Catalog:
         return int(attempt), list(by_path.values()), latest
 
 
-def _mentions(sql: str, name: str) -> bool:
-    return re.search(rf"\b{re.escape(name)}\b", sql, re.IGNORECASE) is not None
+def table_names(statements: Sequence[duckdb.Statement]) -> set[str] | None:
+    """The lower-case names of the tables and views ``statements`` read, without catalog or schema
+    (names in string literals or comments, and CTE names, are not among them); None where DuckDB
+    cannot tell, or for a statement that is not a query (the caller then attaches everything)."""
+    names: set[str] = set()
+    for st in statements:
+        found = _statement_table_names(st.query) if st.type.name in _READ_STATEMENTS else None
+        if found is None:  # USE, SET, ...: their effect on name resolution is not in the names
+            return None
+        names |= found
+    return names
+
+
+@functools.lru_cache(maxsize=1024)  # a reader repeats its queries (the report, a notebook's loop)
+def _statement_table_names(sql: str) -> frozenset[str] | None:
+    with contextlib.closing(_get_engine().db.cursor()) as cur:
+        try:
+            found = duckdb.get_table_names(sql, connection=cur)
+        except duckdb.Error:
+            # get_table_names binds the statement over placeholder tables, which DuckDB cannot do
+            # for a prepared parameter ($run) or a USING join (2.0: "Unexpected prepared
+            # parameter", "Column ... does not exist on left side of join"): read the parse tree.
+            found = _parsed_table_names(cur, sql)
+    return None if found is None else frozenset(n.lower() for n in found)
+
+
+def _parsed_table_names(cur: duckdb.DuckDBPyConnection, sql: str) -> set[str] | None:
+    """The tables one SELECT statement reads, from its parse tree (``json_serialize_sql``: parsed,
+    never bound); a name that a CTE in scope defines is the CTE. None for other statements."""
+    try:
+        tree = json.loads(cur.execute("SELECT json_serialize_sql($sql)", {"sql": sql}).fetchall()[0][0])
+    except duckdb.Error:
+        return None
+    if tree.get("error"):
+        return None  # "Only SELECT statements can be serialized" (EXPLAIN, PIVOT, ...)
+    found: set[str] = set()
+
+    def walk(node: object, ctes: frozenset[str]) -> None:
+        if isinstance(node, list):
+            for v in node:
+                walk(v, ctes)
+            return
+        if not isinstance(node, dict):
+            return
+        if node.get("cte_map"):
+            ctes = ctes | {e["key"].lower() for e in node["cte_map"].get("map", [])}
+        if node.get("type") in ("BASE_TABLE", "SHOW_REF") and node.get("table_name"):
+            name = node["table_name"].strip('"')
+            if node.get("schema_name") or node.get("catalog_name") or name.lower() not in ctes:
+                found.add(name)
+        for v in node.values():
+            walk(v, ctes)
+
+    walk(tree.get("statements", []), frozenset())
+    return found
 
 
 # --- output formats for `r2lpl sql` ---------------------------------------------------------

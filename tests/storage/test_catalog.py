@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 
+import duckdb
 import pyarrow as pa
 import pytest
 
@@ -208,3 +209,34 @@ def test_a_lock_held_too_long_is_one_clear_error(tmp_path) -> None:
         holder.kill()
         holder.wait()
     cat.register_run("demo", {})  # and works once the lock is gone
+
+
+def test_table_names_ignore_literals_comments_and_cte_names() -> None:
+    def names(sql: str):
+        return catalog_lib.table_names(duckdb.connect().extract_statements(sql))
+
+    assert names("SELECT * FROM mined_frames WHERE primary_reason <> 'runs' -- artifacts") == {"mined_frames"}
+    assert names("/* stage_runs */ WITH runs AS (SELECT 1 AS x) SELECT * FROM runs, Targets") == {"targets"}
+    # parameters and USING joins, which DuckDB's get_table_names cannot bind, go by the parse tree
+    assert names("SELECT s.round FROM scores s JOIN runs r USING (run) WHERE s.run = $run") == {"scores", "runs"}
+    assert names("SELECT * FROM catalog.artifacts; DESCRIBE memory") == {"artifacts", "memory"}
+    assert names("SHOW TABLES") == set() and names("EXPLAIN SELECT * FROM memory WHERE run = $run") is None
+
+
+def test_a_catalog_name_in_a_literal_or_comment_does_not_attach_the_catalog(tmp_path) -> None:
+    store, cat = store_lib.Store(tmp_path), catalog_lib.Catalog(tmp_path, lock_timeout_s=0.3)
+    _put(store, cat, 1, 3)
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import duckdb, sys, time; c = duckdb.connect(); "
+        f"c.execute(\"ATTACH '{cat.path}' AS x\"); print('held', flush=True); time.sleep(30)")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        got = cat.query("/* from the artifacts table */ SELECT count(*) AS n FROM mined_frames "
+                        "WHERE primary_reason <> 'runs' AND run = $run -- stage_runs", params={"run": "demo"})
+        assert got.column("n").to_pylist() == [3]  # the view alone: the file's lock was never asked for
+        with pytest.raises(catalog_lib.CatalogLockedError):
+            cat.query("SELECT count(*) FROM artifacts")
+    finally:
+        holder.kill()
+        holder.wait()
