@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from r2lpl import atomic
+from r2lpl import atomic, jsonable
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import checkpoint as checkpoint_lib
 from r2lpl.model import losses
@@ -353,13 +353,4 @@ def pretrain_from_scenarios(train_set: types.ScenarioSet, val_set: types.Scenari
 def write_report(figures: dict, path: str | pathlib.Path) -> pathlib.Path:
     """The figures as JSON (NaN written as null)."""
     path = pathlib.Path(path)
-
-    def clean(x):
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return [clean(v) for v in x]
-        return x
-    return atomic.write_text(path, json.dumps(clean(figures), indent=2, sort_keys=True) + "\n")
+    return atomic.write_text(path, json.dumps(jsonable.nan_to_null(figures), indent=2, sort_keys=True) + "\n")

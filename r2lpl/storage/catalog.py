@@ -25,7 +25,6 @@ import glob
 import io
 import json
 import logging
-import math
 import os
 import pathlib
 import random
@@ -37,6 +36,7 @@ from typing import Iterator, Sequence
 import duckdb
 import pyarrow as pa
 
+from r2lpl import jsonable
 from r2lpl.storage import schemas, store as store_lib
 
 log = logging.getLogger(__name__)
@@ -592,15 +592,14 @@ def _parsed_table_names(cur: duckdb.DuckDBPyConnection, sql: str) -> set[str] | 
 # --- output formats for `r2lpl sql` ---------------------------------------------------------
 
 def _plain(value: object) -> object:
-    """A JSON-ready value: NaN/inf become null (JSON has no NaN), others their str."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, (str, int, float, bool)) or value is None:
+    """A JSON-ready value: NaN/inf become null (JSON has no NaN), times ISO 8601, others their str.
+    (Dict keys stay as they are: Arrow's rows and structs have str keys.)"""
+    return jsonable.nan_to_null(value, _plain_leaf)
+
+
+def _plain_leaf(value: object) -> object:
+    if isinstance(value, (str, int, bool)) or value is None:
         return value
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, (datetime.datetime, datetime.date, datetime.time)):
         return value.isoformat()
     return str(value)
