@@ -33,6 +33,7 @@ import torch
 
 from r2lpl.model import losses
 from r2lpl.model import samples as samples_lib
+from r2lpl.model import schedule
 
 SOURCES = ("new", "memory", "expert")  # sample_losses.source values: D_r, M_r, D_E^r
 
@@ -199,11 +200,8 @@ def _nanmean(x: np.ndarray) -> float | None:
 def learning_rate(step: int, total_steps: int, cfg: LPLConfig) -> float:
     """lr at optimiser step ``step`` (0-based): optional linear warm-up, then cosine from cfg.lr
     to cfg.min_lr at the last step (METHOD.md §6, code)."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    rest = max(1, total_steps - 1 - cfg.warmup_steps)
-    progress = min(1.0, (step - cfg.warmup_steps) / rest)
-    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress))
+    return schedule.warmup_cosine(step, cfg.lr, cfg.min_lr, cfg.warmup_steps,
+                                  max(1, total_steps - 1 - cfg.warmup_steps))
 
 
 def expert_mix_size(num_new: int, num_expert: int, cfg: LPLConfig) -> int:
@@ -334,6 +332,7 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
     steps_per_epoch = math.ceil(len(stream) / cfg.batch_size)
     total = cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = schedule.scheduler(opt, lambda s: learning_rate(s, total, cfg))
     model.train()
 
     num_rows = n + e + m
@@ -348,9 +347,7 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
         perm = stream[torch.randperm(len(stream), generator=gen).numpy()]
         for lo in range(0, len(perm), cfg.batch_size):
             t0 = time.perf_counter()
-            lr = learning_rate(step, total, cfg)
-            for group in opt.param_groups:
-                group["lr"] = lr
+            lr = sched.get_last_lr()[0]
             main = perm[lo:lo + cfg.batch_size]
             mem = np.zeros(0, np.int64)
             if len(mem_rows):  # the memory batch: the next rows of a shuffled cycle over M_r
@@ -391,6 +388,7 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
             if cfg.grad_clip_norm is not None:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
             opt.step()
+            sched.step()
             train_seconds += time.perf_counter() - t0
 
             g = idx.numpy()

@@ -27,6 +27,7 @@ from r2lpl.model import checkpoint as checkpoint_lib
 from r2lpl.model import losses
 from r2lpl.model import planner as planner_lib
 from r2lpl.model import samples as samples_lib
+from r2lpl.model import schedule
 from r2lpl.model import targets as targets_lib
 from r2lpl.sim import types
 
@@ -120,11 +121,7 @@ def learning_rate(step: int, total_steps: int, cfg: TrainConfig) -> float:
     """METHOD.md §3 schedule at optimiser step ``step`` (0-based): linear warm-up to cfg.lr over
     min(warmup_steps, warmup_fraction x total) steps, then cosine decay to cfg.min_lr at the end."""
     warm = warmup_steps(total_steps, cfg)
-    if step < warm:
-        return cfg.lr * (step + 1) / warm
-    rest = max(1, total_steps - warm)
-    progress = min(1.0, (step - warm) / rest)
-    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress))
+    return schedule.warmup_cosine(step, cfg.lr, cfg.min_lr, warm, max(1, total_steps - warm))
 
 
 def warmup_steps(total_steps: int, cfg: TrainConfig) -> int:
@@ -213,6 +210,7 @@ def _train(train: samples_lib.SampleSet, val_samples, library, planner_cfg, cfg:
     num, k = train.size, library.size
     steps_per_epoch = math.ceil(num / cfg.batch_size)
     total = cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
+    sched = schedule.scheduler(opt, lambda s: learning_rate(s, total, cfg))
     feats = train.features.to_torch()
     tid, tsc = torch.from_numpy(train.target_ids), torch.from_numpy(train.target_scores)
 
@@ -225,9 +223,7 @@ def _train(train: samples_lib.SampleSet, val_samples, library, planner_cfg, cfg:
         epoch_losses = []
         for lo in range(0, num, cfg.batch_size):
             t0 = time.perf_counter()
-            lr = learning_rate(step, total, cfg)
-            for group in opt.param_groups:
-                group["lr"] = lr
+            lr = sched.get_last_lr()[0]
             idx = perm[lo:lo + cfg.batch_size]
             loss, valid = _batch_loss(model, feats, idx, tid, tsc, k, cfg, gen)
             mean = losses.mean_over_valid(loss, valid)
@@ -236,6 +232,7 @@ def _train(train: samples_lib.SampleSet, val_samples, library, planner_cfg, cfg:
             if cfg.grad_clip_norm is not None:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
             opt.step()
+            sched.step()
             train_seconds += time.perf_counter() - t0
             step += 1
             seen += len(idx)
