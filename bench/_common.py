@@ -14,10 +14,38 @@ import numpy as np
 from r2lpl.sim import types
 
 
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+_limits: list = []  # the threadpoolctl limiter, kept for the life of the process
+
+
 def single_core() -> None:
-    """Pin BLAS and torch to one thread: the goals are per core."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+    """Pin BLAS, OpenMP and torch to one thread: the goals are per core.
+
+    numpy is loaded by now (this module imports it) and its BLAS read the environment when it
+    loaded, so setting variables alone would not reach it: threadpoolctl sets the thread count
+    of every pool loaded so far, torch (when loaded) is told directly, and the variables reach
+    the libraries loaded later (torch's OpenMP among them) and worker processes.
+    """
+    import threadpoolctl
+
+    for var in _THREAD_VARIABLES:
+        os.environ[var] = "1"
+    _limits.append(threadpoolctl.threadpool_limits(limits=1))
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
+def thread_counts() -> dict:
+    """The threads this process runs with now: per thread-pool kind (``blas``, ``openmp``) the
+    largest count of any loaded library of that kind, and torch's intra-op threads (when loaded)."""
+    import threadpoolctl
+
+    out: dict = {}
+    for pool in threadpoolctl.threadpool_info():
+        out[pool["user_api"]] = max(out.get(pool["user_api"], 0), pool["num_threads"])
+    if "torch" in sys.modules:
+        out["torch"] = sys.modules["torch"].get_num_threads()
+    return out
 
 
 def median_time(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
@@ -65,9 +93,12 @@ def highway_scenario(i: int, num_objects: int = 50, num_steps: int = 171, seed: 
 
 
 def emit(figures: dict) -> None:
-    """The last line of every bench script: one JSON object of its figures."""
+    """The last line of every bench script: one JSON object of its figures, with ``threads``, the
+    thread counts it ran with (`thread_counts`), after a line saying them."""
+    threads = thread_counts()
+    print("threads: " + ", ".join(f"{k} {v}" for k, v in sorted(threads.items())))
     sys.stdout.flush()
-    print(json.dumps(figures, sort_keys=True))
+    print(json.dumps({**figures, "threads": threads}, sort_keys=True))
 
 
 def registration_ms(cat, files: list, repeats: int, per_stage: int = 4) -> dict:
