@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import functools
 import html
 import importlib
 import io
@@ -25,6 +26,9 @@ import json
 import math
 import pathlib
 from typing import Any, Callable, Optional, Sequence
+
+import jinja2
+import markupsafe
 
 from r2lpl import atomic
 from r2lpl.storage import catalog as catalog_lib
@@ -312,36 +316,32 @@ def scenario_pictures(cat, run: str, info: RunInfo, worst: list[dict]) -> tuple[
 
 # ----------------------------------------------------------------------------- HTML
 
-_CSS = """
-body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:2rem auto;max-width:1200px;color:#222}
-h1{font-size:1.5rem}h2{font-size:1.15rem;margin-top:2rem;border-bottom:1px solid #ddd}
-table{border-collapse:collapse;margin:.5rem 0;font-size:.85rem}
-th,td{border:1px solid #ccc;padding:.2rem .5rem;text-align:right}th{background:#f3f3f3}
-td.l,th.l{text-align:left}img{max-width:100%}.note{color:#666;font-size:.85rem}
-.missing{border:2px dashed #d62728;padding:.6rem;color:#a00}figure{display:inline-block;margin:.5rem}
-figcaption{font-size:.8rem;color:#555;max-width:560px}figure img{max-width:560px}
-"""
+TEMPLATE = "report.html"  # r2lpl/pipeline/templates/: the page's markup and stylesheet
 
 
-def _fmt(v: Any) -> str:
+def _escape(value: Any) -> markupsafe.Markup:
+    """Jinja's finalize: every ``{{ value }}`` escaped as ``html.escape`` does (``&#x27;``, where
+    markupsafe writes ``&#39;``), so the page's bytes are those of the f-string page it replaced;
+    markup (a macro's output) passes as it is. Autoescape escapes whatever skips this."""
+    return value if isinstance(value, markupsafe.Markup) else markupsafe.Markup(html.escape(str(value)))
+
+
+def _cell(v: Any) -> str:
+    """A table cell's text: two decimals for a float, a dash for nothing (NULL, NaN)."""
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "–"
     if isinstance(v, float):
         return f"{v:.2f}"
-    return html.escape(str(v))
+    return str(v)
 
 
-def html_table(data: list[dict], columns: Sequence[tuple[str, str]], left: Sequence[str] = ()) -> str:
-    if not data:
-        return '<p class="note">no rows yet</p>'
-    cls = {k: ' class="l"' if k in left else "" for k, _ in columns}
-    head = "".join(f"<th{cls[k]}>{html.escape(h)}</th>" for k, h in columns)
-    body = "".join("<tr>" + "".join(f"<td{cls[k]}>{_fmt(r.get(k))}</td>" for k, _ in columns) + "</tr>" for r in data)
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-
-
-def _img(uri: str, alt: str) -> str:
-    return f'<img src="{uri}" alt="{html.escape(alt)}">'
+@functools.cache
+def _environment() -> jinja2.Environment:
+    env = jinja2.Environment(loader=jinja2.PackageLoader("r2lpl.pipeline", "templates"), autoescape=True,
+                             finalize=_escape, undefined=jinja2.StrictUndefined, trim_blocks=True,
+                             lstrip_blocks=True, keep_trailing_newline=True)
+    env.filters["cell"] = _cell
+    return env
 
 
 def round_table_rows(policy: list[dict], split: str, protocol: str) -> list[dict]:
@@ -371,81 +371,35 @@ def variants_rows(scores: list[dict], runs: Sequence[str]) -> tuple[list[dict], 
 
 
 def build_report(store: str | pathlib.Path, run: str, compare: Sequence[str] | None = None) -> str:
-    """The report page of ``run`` as one HTML string."""
+    """The report page of ``run`` as one HTML string (the template's sections, in order)."""
     cat = catalog_lib.Catalog(store)
     info = run_info(cat, run)
     policy = policy_scores(cat, run)
     expert = expert_scores(cat, run, info.expert)
-    parts = [f"<h1>R²LPL run <code>{html.escape(run)}</code></h1>",
-             f'<p class="note">variant <b>{html.escape(info.variant)}</b> · preset '
-             f'{html.escape(str(info.config.get("preset")))} · rounds on <b>{html.escape(info.rounds_set)}</b> · '
-             f'expert = {html.escape(info.expert)} · store {html.escape(str(cat.root))}</p>']
-
-    parts.append("<h2>1. Score per round (Fig. 4)</h2>")
-    if policy:
-        parts.append(_img(png_data_uri(round_curve_figure(policy, expert)), "score per round"))
-    else:
-        parts.append('<p class="note">no evaluated round yet (scores of a checkpoint policy)</p>')
-
-    parts.append("<h2>2. Round table (Table II)</h2>")
-    cols = [("round", "round"), ("score", "score"), ("delta", "Δ base")] + [(h, h) for _, h in METRIC_COLUMNS] + [("n", "scenarios")]
-    for split, protocol in sorted({(r["split"], r["protocol"]) for r in policy}):
-        exp = next((e["score"] for e in expert if (e["split"], e["protocol"]) == (split, protocol)), None)
-        parts.append(f"<h3>{html.escape(split)} · {protocol}"
-                     + (f' <span class="note">(expert {exp:.2f})</span>' if exp is not None else "") + "</h3>")
-        parts.append(html_table(round_table_rows(policy, split, protocol), cols))
-    parts.append("<h3>data per round</h3>")
-    parts.append(html_table(data_per_round(cat, run), [("round", "round"), ("mined", "mined frames"),
-                                                         ("mined_scenarios", "mined scenarios"), ("targets", "targets kept"),
-                                                         ("discarded", "unrecoverable"), ("memory", "memory size")]))
-
-    parts.append("<h2>3. Data evolution (Fig. 7)</h2>")
+    expert_of = {(e["split"], e["protocol"]): e["score"] for e in expert}
     retrieved, mem_reason, mem_source = retrieved_by_reason(cat, run), memory_by_reason(cat, run), memory_by_source(cat, run)
-    if retrieved or mem_reason:
-        parts.append(_img(png_data_uri(data_evolution_figure(retrieved, mem_reason, mem_source)), "data evolution"))
-    else:
-        parts.append('<p class="note">no targets or memory yet</p>')
-
-    parts.append("<h2>4. Backward transfer</h2>")
-    parts.append('<p class="note">The round-r policy on the scenarios mined in an earlier round s, against the score '
-                 "of round s's own policy on them: negative = forgotten.</p>")
-    parts.append(html_table(backward_transfer_rows(cat, run),
-                            [("round", "round r"), ("split", "split"), ("protocol", "protocol"),
-                             ("source_round", "mined in s"), ("num_scenarios", "scenarios"), ("score", "score now"),
-                             ("score_at_source", "score after s"), ("backward_transfer", "backward transfer")],
-                            left=("split", "protocol")))
-
-    parts.append(f"<h2>5. Variants (Table IV) · {html.escape(info.rounds_set)} · NR</h2>")
     runs = compare_runs(cat, run, compare)
     vrows, vrounds = variants_rows(variant_scores(cat, runs, info.rounds_set), runs)
-    exp_nr = next((e["score"] for e in expert if (e["split"], e["protocol"]) == (info.rounds_set, "NR")), None)
-    parts.append(f'<p class="note">runs: {html.escape(", ".join(runs))}'
-                 + (f" · expert {exp_nr:.2f}" if exp_nr is not None else "") + "</p>")
-    parts.append(html_table(vrows, [("run", "run"), ("variant", "variant")]
-                            + [(f"r{k}", "base" if k == 0 else f"round {k}") for k in vrounds]
-                            + [("best", "best"), ("last", "last")], left=("run", "variant")))
-
-    parts.append(f"<h2>6. Worst scenarios of the last policy · {html.escape(info.rounds_set)} · NR (Fig. 5/6)</h2>")
     worst = worst_scenarios(cat, run, info.rounds_set)
-    parts.append(html_table(worst, [("round", "round"), ("scenario_id", "scenario"), ("scenario_type", "type"),
-                                    ("score", "score"), ("collisions", "collisions"), ("drivable", "drivable"),
-                                    ("progress", "progress")], left=("scenario_id", "scenario_type")))
-    pics, why = scenario_pictures(cat, run, info, worst) if worst else ([], None)
-    for caption, uri in pics:
-        parts.append(f"<figure>{_img(uri, caption)}<figcaption>{html.escape(caption)}</figcaption></figure>")
-    if why:
-        parts.append(f'<div class="missing"><b>Pictures missing:</b> {html.escape(why)}. This section draws with '
-                     "<code>r2lpl.tasks.pictures.mined_state_figure(row, scenario, road_map, library, out, cfg)</code> "
-                     "(a mined state and its candidates: Fig. 5) and <code>rollout_strip_figure(steps, targets, "
-                     "scenario, road_map, out)</code> (a rollout and its mined states: Fig. 6).</div>")
-
-    parts.append("<h2>7. Stage timing</h2>")
-    parts.append(html_table(stage_timing(cat, run), [("round", "round"), ("stage", "stage"), ("computed", "computed"),
-                                                     ("reused", "reused"), ("failed", "failed"), ("seconds", "seconds")],
-                            left=("stage",)))
-    body = "\n".join(parts)
-    return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>R²LPL report · {html.escape(run)}'
-            f"</title><style>{_CSS}</style></head><body>\n{body}\n</body></html>\n")
+    pictures, why = scenario_pictures(cat, run, info, worst) if worst else ([], None)
+    return _environment().get_template(TEMPLATE).render(
+        run=run, variant=info.variant, preset=info.config.get("preset"), rounds_set=info.rounds_set,
+        expert=info.expert, store=cat.root,
+        round_curve=png_data_uri(round_curve_figure(policy, expert)) if policy else None,
+        round_columns=[("round", "round"), ("score", "score"), ("delta", "Δ base")]
+        + [(h, h) for _, h in METRIC_COLUMNS] + [("n", "scenarios")],
+        round_tables=[{"split": split, "protocol": protocol, "expert": expert_of.get((split, protocol)),
+                       "rows": round_table_rows(policy, split, protocol)}
+                      for split, protocol in sorted({(r["split"], r["protocol"]) for r in policy})],
+        data_rows=data_per_round(cat, run),
+        evolution=(png_data_uri(data_evolution_figure(retrieved, mem_reason, mem_source))
+                   if retrieved or mem_reason else None),
+        backward_rows=backward_transfer_rows(cat, run),
+        runs=", ".join(runs), expert_nr=expert_of.get((info.rounds_set, "NR")), variant_rows=vrows,
+        variant_columns=[("run", "run"), ("variant", "variant")]
+        + [(f"r{k}", "base" if k == 0 else f"round {k}") for k in vrounds] + [("best", "best"), ("last", "last")],
+        worst_rows=worst, pictures=pictures, pictures_missing=why,
+        timing_rows=stage_timing(cat, run))
 
 
 def write_report(store: str | pathlib.Path, run: str, out: str | pathlib.Path,

@@ -115,6 +115,41 @@ def test_report_is_one_self_contained_page_of_catalog_numbers(fake_store, tmp_pa
     assert "Pictures missing" in page or "<figure>" in page
 
 
+HOSTILE_RUN = "<script>alert('run')</script>"
+HOSTILE_SCENARIO = "<script>alert(\"scenario\")</script>"
+
+
+def hostile_run(root) -> None:
+    """Ids and config values a user controls, as markup: a run id (the runs table takes any), a
+    scenario id (it comes from the scenario files), the variant and preset (from the config)."""
+    st, cat = store_lib.Store(root), catalog_lib.Catalog(root)
+    config = {"preset": "<b>tiny</b>", "scenarios": {"split": SPLIT, "seed": 0},
+              "rocl": {"variant": "<img src=x onerror=alert(1)>", "expert_planner": "log-replay"}}
+    cat.register_run(HOSTILE_RUN, config)
+    cat.register_run("evil", config)
+    planner = "checkpoint:/store/evil/round=1/train/checkpoint.pt"
+    tag = evaluate_tasks.EvalCase(planner=planner, controller="lqr", agents="log", batch_size=1).tag
+    write(st, cat, "evil", 1, "evaluate", "metrics",
+          fake_table("metrics", 2, scenario_id=[HOSTILE_SCENARIO, "s1"], scenario_type="<i>stop</i>",
+                     score=[0.1, 0.2]), shard=f"{SPLIT}.{tag}")
+    write(st, cat, "evil", 1, "evaluate", "scores", schemas.conform("scores", pa.Table.from_pylist(
+        [{"split": SPLIT, "protocol": "NR", "planner": planner, "num_scenarios": 2, "score": 15.0,
+          **{f"mean_{m}": 0.15 for m in schemas.METRIC_NAMES}}])), shard=SPLIT)
+
+
+def test_ids_and_config_values_come_out_escaped(tmp_path) -> None:
+    hostile_run(tmp_path)
+    pages = [report.build_report(tmp_path, "evil", compare=[HOSTILE_RUN]), report.build_report(tmp_path, HOSTILE_RUN)]
+    for page in pages:
+        assert "<script" not in page and "<img src=x" not in page and "<b>tiny" not in page and "<i>stop" not in page
+    evil, by_id = pages
+    assert "&lt;script&gt;alert(&quot;scenario&quot;)&lt;/script&gt;" in evil  # worst-scenarios table
+    assert "runs: evil, &lt;script&gt;alert(&#x27;run&#x27;)&lt;/script&gt;" in evil  # variants note
+    assert "&lt;img src=x onerror=alert(1)&gt;" in evil and "preset &lt;b&gt;tiny&lt;/b&gt;" in evil
+    assert "<title>R²LPL report · &lt;script&gt;alert(&#x27;run&#x27;)&lt;/script&gt;</title>" in by_id
+    assert "<h1>R²LPL run <code>&lt;script&gt;alert(&#x27;run&#x27;)&lt;/script&gt;</code></h1>" in by_id
+
+
 def test_variants_come_from_compare_or_the_prefix(fake_store) -> None:
     cat = catalog_lib.Catalog(fake_store)
     assert report.compare_runs(cat, "cmp-r2lpl", None) == ["cmp-r2lpl", "cmp-r2-sft"]
