@@ -3,7 +3,12 @@ artifacts (goal: <= 5 ms median): as the pipeline registers them, with their sta
 completion in one transaction (tasks.common.run_stage; ``register_ms`` is what one more file
 adds to that commit), and as one `Catalog.register_artifact` call in a short session of its
 own (attach, insert, commit, detach: ``register_standalone_ms``, bounded below by the disk's
-fsync). The view side is timed too: one `Catalog.query` over a view of --files Parquet files."""
+fsync). The view side is timed too: one `Catalog.query` over a view of --files Parquet files.
+
+Every commit also publishes the readers' snapshot (catalog.snapshot.duckdb, so that readers never
+take the writer's lock): ``snapshot_ms`` is what that adds per commit, the median of a stage
+completion with publishing less the median without (interleaved, on the same catalog), and
+``snapshot_publish_ms`` the publish alone (copy the three tables into a new file, fsync, rename)."""
 
 from __future__ import annotations
 
@@ -33,6 +38,35 @@ def fsync_ms(folder: str, repeats: int = 50) -> float:
             os.fsync(f.fileno())
             times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
+
+
+class _NoSnapshot(catalog_lib.Catalog):
+    def _publish(self, cur) -> None:
+        pass
+
+
+def snapshot_cost(cat: catalog_lib.Catalog, repeats: int) -> dict:
+    """Median ms per commit of a stage attempt's completion with and without the readers' snapshot,
+    and of the publish alone, on the catalog as it is (interleaved: a load change hits both)."""
+    bare = _NoSnapshot(cat.root)
+    code = resume.code_version()
+    times: dict[str, list[float]] = {"with": [], "without": [], "publish": []}
+    for i in range(repeats):
+        for name, c in (("with", cat), ("without", bare)):
+            key = resume.stage_key("bench-snapshot", {"attempt": i, "who": name}, [], code)
+            c.stage_started("bench", 0, "bench-snapshot", key, shard=str(i))
+            t0 = time.perf_counter()
+            c.stage_finished("bench", 0, "bench-snapshot", key, "completed", shard=str(i))
+            times[name].append((time.perf_counter() - t0) * 1e3)
+        with bare._session(read_only=False) as cur:
+            cur.execute("USE memory")
+            t0 = time.perf_counter()
+            cat._publish(cur)
+            times["publish"].append((time.perf_counter() - t0) * 1e3)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    med["added"] = med["with"] - med["without"]
+    med["bytes"] = cat.snapshot_path.stat().st_size
+    return med
 
 
 def main() -> None:
@@ -67,6 +101,7 @@ def main() -> None:
             lambda: cat.query("SELECT round, count(*) FROM rollout_events GROUP BY round"), repeats=10) * 1e3
         disk_ms = fsync_ms(tmp)
         staged = _common.registration_ms(cat, files, args.registrations // 3)
+        snapshot = snapshot_cost(cat, args.registrations // 3)
         total = cat.query("SELECT count(*) AS n FROM artifacts").column("n")[0].as_py()
     times_ms.sort()
     median_ms = statistics.median(times_ms)
@@ -79,9 +114,15 @@ def main() -> None:
     print(f"CPU time per registration: {cpu_ms:.2f} ms (wall minus this is waiting: disk, other processes)")
     print(f"disk: write + fsync {disk_ms:.2f} ms (register / fsync = {median_ms / disk_ms:.1f})")
     print(f"view query over {len(files)} files: {query_ms:.1f} ms (median of 10, views made per session)")
+    print(f"readers' snapshot: +{snapshot['added']:.2f} ms per commit (stage completion {snapshot['with']:.2f} ms "
+          f"with it, {snapshot['without']:.2f} ms without; the publish alone {snapshot['publish']:.2f} ms; "
+          f"file {snapshot['bytes'] / 1e6:.2f} MB for {total} artifacts)")
     _common.emit({"register_ms": round(staged["marginal"], 3), "stage_finish_ms": round(staged["finish_without"], 3),
                   "register_standalone_ms": round(median_ms, 3), "register_p90_ms": round(p90_ms, 3), "fsync_ms": round(disk_ms, 3), "register_cpu_ms": round(cpu_ms, 3),
-                  "view_query_ms": round(query_ms, 1), "registrations": args.registrations})
+                  "view_query_ms": round(query_ms, 1), "registrations": args.registrations,
+                  "snapshot_ms": round(snapshot["added"], 3), "snapshot_publish_ms": round(snapshot["publish"], 3),
+                  "commit_with_snapshot_ms": round(snapshot["with"], 3),
+                  "commit_without_snapshot_ms": round(snapshot["without"], 3), "snapshot_bytes": snapshot["bytes"]})
 
 
 if __name__ == "__main__":

@@ -12,6 +12,16 @@ moment, so a store that was moved or copied whole answers at its new place, and 
 is re-expanded by every query, so a new round's file shows up with no re-registration.
 (A view persisted in the file would freeze an absolute path, or a path relative to the
 reader's working directory, and could not be created before the first file exists.)
+
+Readers never take the writer's lock: every write session, before it lets go of the file,
+copies the three tables into ``catalog.snapshot.duckdb`` (a new file, renamed over the old
+one), and every read-only session attaches that snapshot. A reader therefore sees the catalog
+as of the last commit before its session opened, and a session held open for an hour keeps
+the file it opened (the rename leaves it in place) while the pipeline goes on writing.
+
+A damaged Parquet file (truncated, extended, no footer) is kept out of the views with a
+warning naming it, so queries that do not need it keep working; the next run of its stage
+finds the same damage by sha256 (storage.resume) and recomputes it.
 """
 
 from __future__ import annotations
@@ -29,6 +39,8 @@ import os
 import pathlib
 import random
 import re
+import secrets
+import socket
 import threading
 import time
 from typing import Iterator, Sequence
@@ -41,10 +53,11 @@ from r2lpl.storage import schemas, store as store_lib
 log = logging.getLogger(__name__)
 
 CATALOG_FILE = "catalog.duckdb"
+SNAPSHOT_FILE = "catalog.snapshot.duckdb"  # what readers open: the tables as of the last commit
 ALIAS = "catalog"  # the attached file's name inside a session: `catalog.artifacts`
 VIEWS = tuple(schemas.SCHEMAS)
 CATALOG_TABLES = ("runs", "artifacts", "stage_runs")
-STAGE_STATUSES = ("running", "completed", "failed", "cached")
+STAGE_STATUSES = ("running", "completed", "failed", "cached", "abandoned")
 DEFAULT_LOCK_TIMEOUT_S = 60.0
 _DUCKDB_CONFIG = {
     # Only the extensions compiled into the wheel (parquet, json, icu): never download at run time.
@@ -98,12 +111,18 @@ CREATE TABLE IF NOT EXISTS {ALIAS}.stage_runs (
     stage VARCHAR NOT NULL,
     shard VARCHAR,
     key VARCHAR NOT NULL,
-    status VARCHAR NOT NULL,            -- running | completed | failed | cached
+    status VARCHAR NOT NULL,            -- running | completed | failed | cached | abandoned
     started TIMESTAMPTZ NOT NULL DEFAULT current_timestamp,
     ended TIMESTAMPTZ,
     error VARCHAR,                      -- one line, for failed attempts
     flow_run_id VARCHAR                 -- Prefect flow-run id
 );
+-- Who runs an attempt, so a later run can tell a live one from one whose process is gone
+-- (kill -9, a crash, a shard that could not record its end): see Catalog.stage_started.
+ALTER TABLE {ALIAS}.stage_runs ADD COLUMN IF NOT EXISTS host VARCHAR;
+ALTER TABLE {ALIAS}.stage_runs ADD COLUMN IF NOT EXISTS pid INTEGER;
+ALTER TABLE {ALIAS}.stage_runs ADD COLUMN IF NOT EXISTS pid_start BIGINT;  -- the process's start (/proc ticks)
+ALTER TABLE {ALIAS}.stage_runs ADD COLUMN IF NOT EXISTS abandoned TIMESTAMPTZ;  -- when found dead
 """
 
 
@@ -227,6 +246,41 @@ def one_line(e: BaseException) -> str:
     return " ".join(out)
 
 
+# Attempts this process started and has not finished: (catalog file, stage_runs id) -> key.
+_OPEN_ATTEMPTS: dict[tuple[str, int], str] = {}
+_OPEN_LOCK = threading.Lock()
+
+
+def _process_start(pid: int) -> int | None:
+    """The start time of process ``pid`` in clock ticks since boot (/proc), None where unknown:
+    with the pid it names one process, though pids are reused."""
+    try:
+        stat = pathlib.Path(f"/proc/{pid}/stat").read_text()
+        return int(stat.rsplit(")", 1)[1].split()[19])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _this_process() -> tuple[str, int, int | None]:
+    return socket.gethostname(), os.getpid(), _process_start(os.getpid())
+
+
+def _pid_alive(pid: int, pid_start: int | None) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # another user's process: alive
+    now_start = _process_start(pid)
+    if pid_start is not None and now_start is not None and now_start != pid_start:
+        return False  # the pid now names another process
+    if pathlib.Path(f"/proc/{pid}/stat").is_file():
+        state = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        return state != "Z"  # a zombie runs nothing
+    return True
+
+
 def _sql_str(s: str) -> str:
     return "'" + s.replace("'", "''") + "'"
 
@@ -237,7 +291,9 @@ class Catalog:
     def __init__(self, store_root: str | os.PathLike, lock_timeout_s: float = DEFAULT_LOCK_TIMEOUT_S):
         self.root = pathlib.Path(store_root).resolve()
         self.path = self.root / CATALOG_FILE
+        self.snapshot_path = self.root / SNAPSHOT_FILE
         self.lock_timeout_s = lock_timeout_s
+        self.skipped: list[str] = []  # the damaged files the last session's views left out, one line each
         self._ready = False
 
     def __repr__(self) -> str:
@@ -245,18 +301,20 @@ class Catalog:
 
     # --- sessions ----------------------------------------------------------------------------
 
-    def _attach(self, cur: duckdb.DuckDBPyConnection, read_only: bool) -> None:
+    def _attach(self, cur: duckdb.DuckDBPyConnection, read_only: bool, path: pathlib.Path | None = None) -> None:
+        """Attach the catalog file (``path``: another file under the same name) with retry on lock."""
         if read_only and not self.path.is_file():
             raise CatalogMissingError(f"{self.path}: no catalog here; run a pipeline stage first, or point "
                                       "--store / R2LPL_STORE at a store folder")
         if not read_only:
             self.root.mkdir(parents=True, exist_ok=True)
-        stmt = f"ATTACH {_sql_str(str(self.path))} AS {ALIAS}" + (" (READ_ONLY)" if read_only else "")
+        path = path or self.path
+        stmt = f"ATTACH {_sql_str(str(path))} AS {ALIAS}" + (" (READ_ONLY)" if read_only else "")
         waiting = self.path.with_name(self.path.name + ".writer-waiting")
         deadline = time.monotonic() + self.lock_timeout_s
         sleep_s = _BACKOFF_S[0]
         while True:
-            if read_only and _fresh(waiting) and time.monotonic() < deadline:
+            if read_only and path == self.path and _fresh(waiting) and time.monotonic() < deadline:
                 time.sleep(_BACKOFF_S[0] * random.uniform(1.0, 3.0))  # a writer goes first
                 continue
             try:
@@ -266,7 +324,7 @@ class Catalog:
                 return
             except duckdb.Error as e:
                 if not _is_lock_error(e):
-                    raise CatalogError(f"{self.path}: cannot open the catalog: {one_line(e)}") from e
+                    raise CatalogError(f"{path}: cannot open the catalog: {one_line(e)}") from e
                 if time.monotonic() >= deadline:
                     raise CatalogLockedError(
                         f"{self.path}: locked by another process for over {self.lock_timeout_s:.0f} s "
@@ -277,23 +335,97 @@ class Catalog:
             time.sleep(sleep_s * random.uniform(0.5, 1.5))
             sleep_s = min(2 * sleep_s, _BACKOFF_S[1])
 
+    def _publish(self, cur: duckdb.DuckDBPyConnection) -> None:
+        """Copy the attached catalog's tables into a new snapshot file and rename it over the old one.
+
+        Called while the catalog is attached (a writer's exclusive lock, or a reader's shared
+        one), so no commit can land between the copy and the rename: the snapshot is always a
+        state the catalog was in, and never goes back in time. A reader holding the old file
+        keeps it (the rename drops the name, not the open file).
+        """
+        tmp = self.snapshot_path.with_name(f"{SNAPSHOT_FILE}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+        alias = "r2lpl_snapshot"
+        try:
+            cur.execute(f"ATTACH {_sql_str(str(tmp))} AS {alias}")
+            try:
+                tables = {r[0] for r in cur.execute(
+                    "SELECT table_name FROM duckdb_tables() WHERE database_name = ?", [ALIAS]).fetchall()}
+                for table in CATALOG_TABLES:
+                    if table in tables:
+                        cur.execute(f"CREATE TABLE {alias}.{table} AS FROM {ALIAS}.{table}")
+                cur.execute(f"CHECKPOINT {alias}")  # everything in the file: no WAL beside it
+            finally:
+                cur.execute(f"DETACH {alias}")
+            pathlib.Path(f"{tmp}.wal").unlink(missing_ok=True)
+            # No fsync: the snapshot is derived. After a crash a reader finds it unreadable (DuckDB
+            # checksums every block) and makes it again; the fsync would double the publish's cost.
+            os.replace(tmp, self.snapshot_path)
+        except BaseException as e:
+            tmp.unlink(missing_ok=True)
+            pathlib.Path(f"{tmp}.wal").unlink(missing_ok=True)
+            # A stale snapshot would show readers an older catalog than they think: drop it, the
+            # next reader makes a fresh one from the catalog file.
+            self.snapshot_path.unlink(missing_ok=True)
+            if not isinstance(e, Exception):
+                raise
+            log.warning("%s: could not publish the readers' snapshot (%s); readers will make one",
+                        self.snapshot_path, one_line(e))
+
+    def _attach_snapshot(self, cur: duckdb.DuckDBPyConnection) -> None:
+        """Attach the readers' snapshot as ``catalog``; make it first if there is none (a store
+        written before snapshots, or one whose last publish failed)."""
+        if not self.path.is_file():
+            self._attach(cur, read_only=True)  # raises CatalogMissingError
+        for _ in range(3):
+            if not self.snapshot_path.is_file():
+                self._attach(cur, read_only=True)  # the catalog itself, briefly: a shared lock
+                try:
+                    self._publish(cur)
+                finally:
+                    cur.execute("USE memory")
+                    cur.execute(f"DETACH {ALIAS}")
+            try:
+                cur.execute(f"ATTACH {_sql_str(str(self.snapshot_path))} AS {ALIAS} (READ_ONLY)")
+                return
+            except duckdb.Error as e:
+                # Renamed away between the check and the attach, or damaged: make a new one.
+                if self.snapshot_path.is_file() and "No such file" not in str(e):
+                    log.warning("%s: unreadable (%s); making it again", self.snapshot_path, one_line(e))
+                    self.snapshot_path.unlink(missing_ok=True)
+        raise CatalogError(f"{self.snapshot_path}: cannot open the readers' snapshot; delete it and retry")
+
     @contextlib.contextmanager
-    def _session(self, read_only: bool, attach: bool = True,
-                 views: Sequence[str] = ()) -> Iterator[duckdb.DuckDBPyConnection]:
+    def _session(self, read_only: bool, attach: bool = True, views: Sequence[str] = (),
+                 own_instance: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A connection with the catalog attached as ``catalog`` and ``views`` made.
+
+        Read-only sessions attach the readers' snapshot, never the catalog file, so they hold no
+        lock a writer waits for. ``own_instance``: a DuckDB instance of its own (a long
+        notebook session must not hold the process-wide instance's lock either).
+        """
         engine = _get_engine()
-        with engine.lock:
-            cur = engine.db.cursor()  # own connection: temp views and USE stay in this session
+        lock = contextlib.nullcontext() if own_instance else engine.lock
+        with lock:
+            db = duckdb.connect(":memory:", config=_DUCKDB_CONFIG) if own_instance else None
+            cur = db.cursor() if db is not None else engine.db.cursor()  # own connection: temp views, USE
             attached = False
             try:
-                # Views first: binding them reads Parquet footers, which needs no lock on the file.
-                self._create_views(cur, views)
-                if attach:
+                if attach and read_only:
+                    self._attach_snapshot(cur)
+                    attached = True
+                sizes = self._registered_sizes(cur) if attached and views else {}
+                # A writer's views are made before it attaches: binding them reads Parquet footers.
+                self._create_views(cur, views, sizes)
+                if attach and not read_only:
                     self._attach(cur, read_only)
                     attached = True
-                    if not read_only and not self._ready:
+                    if not self._ready:
                         cur.execute(_DDL)
                         self._ready = True
                 yield cur
+                if attached and not read_only:
+                    cur.execute("USE memory")
+                    self._publish(cur)
             finally:
                 try:
                     if attached:
@@ -301,6 +433,8 @@ class Catalog:
                         cur.execute(f"DETACH {ALIAS}")
                 finally:
                     cur.close()
+                    if db is not None:
+                        db.close()
 
     def init(self) -> None:
         """Create the catalog file and its tables if missing (every write does this too)."""
@@ -311,9 +445,11 @@ class Catalog:
     def connect(self, read_only: bool = True, views: Sequence[str] = VIEWS) -> Iterator[duckdb.DuckDBPyConnection]:
         """A DuckDB connection for analysis (notebooks): the catalog tables plus the Parquet views.
 
-        Keep it short: while it is open, writers of this store wait (DuckDB's file lock).
+        Read-only (the default), it shows the catalog as of the last commit before it opened and
+        keeps that view however long it stays open; the pipeline goes on writing meanwhile.
+        ``read_only=False`` attaches the catalog file itself: writers wait while it is open.
         """
-        with self._session(read_only=read_only, views=views) as cur:
+        with self._session(read_only=read_only, views=views, own_instance=read_only) as cur:
             cur.execute(f"USE {ALIAS}")
             yield cur
 
@@ -323,28 +459,79 @@ class Catalog:
         base = glob.escape(str(self.root))
         return [f"{base}/*/round=*/*/{table}.parquet", f"{base}/*/round=*/*/{table}-*.parquet"]
 
-    def view_sql(self, table: str) -> str | None:
+    def _registered_sizes(self, cur: duckdb.DuckDBPyConnection) -> dict[str, int]:
+        """Store-relative path -> registered size of every current Parquet registration."""
+        try:
+            return dict(cur.execute(f"SELECT path, arg_max(num_bytes, id) FROM {ALIAS}.artifacts "
+                                    "WHERE format = 'parquet' GROUP BY path").fetchall())
+        except duckdb.Error:  # a snapshot of a catalog that has no artifacts table yet
+            return {}
+
+    def damage(self, rel: str, registered_bytes: int | None = None) -> str | None:
+        """Why the Parquet file ``rel`` cannot be read (one line), or None when it looks whole.
+
+        Cheap enough for every file of every view (a stat and 12 bytes): the size against its
+        registration, then the magic bytes at both ends and a footer length that fits. A byte
+        altered inside a data page passes; resume's sha256 check catches it at the next run.
+        """
+        path = self.root / rel
+        try:
+            size = path.stat().st_size
+            if registered_bytes is not None and size != registered_bytes:
+                what = "truncated" if size < registered_bytes else "altered"
+                return f"{rel}: {what} ({size} bytes, registered {registered_bytes})"
+            with open(path, "rb") as f:
+                head = f.read(4)
+                if size < 12:
+                    return f"{rel}: not a Parquet file ({size} bytes)"
+                f.seek(size - 8)
+                tail = f.read(8)
+        except OSError as e:
+            return f"{rel}: unreadable ({e.strerror})"
+        footer = int.from_bytes(tail[:4], "little")
+        if head != b"PAR1" or tail[4:] != b"PAR1" or footer + 12 > size:
+            return f"{rel}: not a whole Parquet file (no footer: truncated or overwritten)"
+        return None
+
+    def view_sql(self, table: str, sizes: dict[str, int] | None = None) -> str | None:
         """The SELECT behind view ``table`` for the store as it is now; None if it has no file yet.
 
         Two globs, not ``<table>*``: ``memory_stats.parquet`` must not join the memory view.
+        When every file looks whole (`damage`) the view reads the globs, re-expanded by each
+        query; otherwise it lists the whole files (fixed for the session) and each damaged one
+        is logged and added to ``self.skipped``.
         """
-        globs = [g for g in self._table_globs(table) if next(glob.iglob(g), None) is not None]
-        if not globs:
+        sizes = sizes or {}
+        prefix_len = len(str(self.root)) + 1
+        files, damaged = [], []
+        for g in self._table_globs(table):
+            for path in sorted(glob.iglob(g)):
+                rel = path[prefix_len:]
+                why = self.damage(rel, sizes.get(rel))
+                (damaged if why else files).append(why or path)
+        for why in damaged:
+            line = f"{why}; left out of the view {table} (the next run of its stage recomputes it)"
+            log.warning("%s", line)
+            self.skipped.append(line)
+        if not files:
             return None
-        prefix_len = len(str(self.root)) + 2  # 1-based substr past "<root>/"
+        sources = ([g for g in self._table_globs(table) if next(glob.iglob(g), None) is not None] if not damaged
+                   else files)
         t = re.escape(table)
         return (
             f"SELECT regexp_extract(filename, '([^/]+)/round=[^/]+/[^/]+/[^/]+$', 1) AS run, "
             f"CAST(round AS INTEGER) AS round, "
             f"NULLIF(regexp_extract(filename, '/{t}-([^/]*)\\.parquet$', 1), '') AS shard, "
-            f"* EXCLUDE (filename, round), substr(filename, {prefix_len}) AS path "
-            f"FROM read_parquet([{', '.join(_sql_str(g) for g in globs)}], hive_partitioning = true, "
+            f"* EXCLUDE (filename, round), substr(filename, {prefix_len + 1}) AS path "
+            f"FROM read_parquet([{', '.join(_sql_str(g) for g in sources)}], hive_partitioning = true, "
             f"union_by_name = true, filename = true)"
         )
 
-    def _create_views(self, cur: duckdb.DuckDBPyConnection, tables: Sequence[str]) -> None:
+    def _create_views(self, cur: duckdb.DuckDBPyConnection, tables: Sequence[str],
+                      sizes: dict[str, int] | None = None) -> None:
+        self.skipped = []
         for table in tables:
-            sql = self.view_sql(table)
+            sql = self.view_sql(table, sizes)
             if sql is None:
                 # No file yet: an empty temp table with the view's columns, so queries still bind.
                 cur.register("_r2lpl_empty", schemas.view_schema(table).empty_table())
@@ -378,11 +565,12 @@ class Catalog:
                     raise ReadOnlyQueryError(
                         f"read-only: {kind} statements are refused; only queries run here "
                         "(SELECT, WITH, FROM, DESCRIBE, SHOW, SUMMARIZE, EXPLAIN)")
-        # Attach only what the text names: a long query over Parquet views then does not hold
-        # the catalog file's lock (writers would wait). No view named = SHOW TABLES and the like.
+        # Make only the views the text names (no view named = SHOW TABLES and the like). A reader
+        # attaches the snapshot, which holds no lock a writer needs, whenever there is a catalog:
+        # its registered sizes tell a truncated file from a whole one.
         views = [v for v in VIEWS if _mentions(sql, v)] or list(VIEWS)
         attach = any(_mentions(sql, t) for t in CATALOG_TABLES) or len(views) == len(VIEWS) \
-            or _mentions(sql, ALIAS)
+            or _mentions(sql, ALIAS) or (read_only and self.path.is_file())
         try:
             with self._session(read_only=read_only, attach=attach, views=views) as cur:
                 if attach:
@@ -441,13 +629,64 @@ class Catalog:
 
     def stage_started(self, run: str, round_: int, stage: str, key: str, flow_run_id: str | None = None,
                       shard: str | int | None = None) -> int:
-        """Record a new attempt of a stage (status running); returns its stage_runs id."""
-        rows = self._write(
-            f"INSERT INTO {ALIAS}.stage_runs (run, round, stage, shard, key, status, flow_run_id) "
-            "VALUES (?, ?, ?, ?, ?, 'running', ?) RETURNING id",
-            [run, round_, stage, None if shard is None else str(shard), key,
-             None if flow_run_id is None else str(flow_run_id)])
-        return int(rows[0][0])
+        """Record a new attempt of a stage (status running, with this process's host and pid);
+        returns its stage_runs id.
+
+        Earlier attempts of the same stage and shard still marked running whose process is gone
+        (killed, crashed, or failed without recording it) are marked ``abandoned`` first, with
+        the time they were found (`abandon_dead`).
+        """
+        shard = None if shard is None else str(shard)
+        host, pid, pid_start = _this_process()
+        with self._session(read_only=False) as cur:
+            cur.execute("BEGIN")
+            self._abandon_dead(cur, "run = ? AND round = ? AND stage = ? AND shard IS NOT DISTINCT FROM ?",
+                               [run, round_, stage, shard])
+            attempt = int(cur.execute(
+                f"INSERT INTO {ALIAS}.stage_runs (run, round, stage, shard, key, status, flow_run_id, host, pid, "
+                "pid_start) VALUES (?, ?, ?, ?, ?, 'running', ?, ?, ?, ?) RETURNING id",
+                [run, round_, stage, shard, key, None if flow_run_id is None else str(flow_run_id), host, pid,
+                 pid_start]).fetchone()[0])
+            cur.execute("COMMIT")
+        with _OPEN_LOCK:
+            _OPEN_ATTEMPTS[(str(self.path), attempt)] = key
+        return attempt
+
+    def abandon_dead(self, run: str | None = None) -> list[int]:
+        """Mark ``abandoned`` every running attempt (of ``run``, or all) whose process is gone;
+        returns their ids. An attempt of another host is left as it is: its liveness cannot be
+        judged from here."""
+        with self._session(read_only=False) as cur:
+            cur.execute("BEGIN")
+            ids = self._abandon_dead(cur, "TRUE" if run is None else "run = ?", [] if run is None else [run])
+            cur.execute("COMMIT")
+        return ids
+
+    def _abandon_dead(self, cur: duckdb.DuckDBPyConnection, where: str, params: list) -> list[int]:
+        rows = cur.execute(f"SELECT id, host, pid, pid_start FROM {ALIAS}.stage_runs WHERE status = 'running' "
+                           f"AND ({where})", params).fetchall()
+        dead = [int(i) for i, host, pid, start in rows if not self._alive(int(i), host, pid, start)]
+        if dead:
+            marks = ", ".join("?" * len(dead))
+            cur.execute(f"UPDATE {ALIAS}.stage_runs SET status = 'abandoned', abandoned = current_timestamp, "
+                        "error = coalesce(error, 'abandoned: its process ' || coalesce(pid::VARCHAR, '?') || "
+                        "' on ' || coalesce(host, 'an unrecorded host') || ' was gone') "
+                        f"WHERE id IN ({marks})", dead)
+            log.warning("%s: %d attempt(s) left running by a process that is gone marked abandoned (ids %s)",
+                        self.path, len(dead), ", ".join(map(str, dead)))
+        return dead
+
+    def _alive(self, attempt: int, host: str | None, pid: int | None, pid_start: int | None) -> bool:
+        """Whether the process of a running attempt may still be running it."""
+        this_host, this_pid, _ = _this_process()
+        if host is None or pid is None:
+            return False  # written before attempts recorded their process: nobody is left to end it
+        if host != this_host:
+            return True
+        if pid == this_pid:  # ours: live only while this process has not ended or given it up
+            with _OPEN_LOCK:
+                return (str(self.path), attempt) in _OPEN_ATTEMPTS
+        return _pid_alive(pid, pid_start)
 
     def stage_finished(self, run: str, round_: int, stage: str, key: str, status: str, error: str | None = None,
                        flow_run_id: str | None = None, shard: str | int | None = None,
@@ -467,6 +706,16 @@ class Catalog:
                              "attempt registers files")
         error = None if error is None else " ".join(str(error).split())
         flow_run_id = None if flow_run_id is None else str(flow_run_id)
+        try:
+            return self._stage_finished(run, round_, stage, key, status, error, flow_run_id, shard, artifacts)
+        finally:
+            # Ended, or given up if recording it failed (a lock held too long): either way not
+            # live any more, so the next attempt of the stage marks a row left running abandoned.
+            with _OPEN_LOCK:
+                for k in [k for k, v in _OPEN_ATTEMPTS.items() if k[0] == str(self.path) and v == key]:
+                    del _OPEN_ATTEMPTS[k]
+
+    def _stage_finished(self, run, round_, stage, key, status, error, flow_run_id, shard, artifacts) -> int:
         with self._session(read_only=False) as cur:
             cur.execute("BEGIN")
             running = cur.execute(f"SELECT max(id) FROM {ALIAS}.stage_runs WHERE key = ? AND status = 'running'",

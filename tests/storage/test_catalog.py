@@ -38,7 +38,7 @@ def test_tables_have_the_designed_columns(tmp_path) -> None:
     assert cols("artifacts") == ["id", "run", "round", "stage", "shard", "name", "path", "format", "sha256",
                                  "num_rows", "num_bytes", "key", "code_version", "created"]
     assert cols("stage_runs") == ["id", "run", "round", "stage", "shard", "key", "status", "started", "ended",
-                                  "error", "flow_run_id"]
+                                  "error", "flow_run_id", "host", "pid", "pid_start", "abandoned"]
 
 
 def test_views_with_no_files_are_empty_with_the_schemas_columns(tmp_path) -> None:
@@ -208,3 +208,94 @@ def test_a_lock_held_too_long_is_one_clear_error(tmp_path) -> None:
         holder.kill()
         holder.wait()
     cat.register_run("demo", {})  # and works once the lock is gone
+
+
+# ----------------------------------------------------------------------------- damaged files, readers, dead attempts
+
+
+def test_a_truncated_parquet_file_is_left_out_of_its_view_with_a_warning_and_other_queries_work(
+        tmp_path, caplog) -> None:
+    store, cat = store_lib.Store(tmp_path), catalog_lib.Catalog(tmp_path)
+    cat.register_run("demo", {})
+    whole = _put(store, cat, 1, 2, shard=0)
+    cut = _put(store, cat, 1, 3, shard=1)
+    path = tmp_path / cut.rel_path
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    garbage = tmp_path / store.artifact_path("demo", 2, "mine", "mined_frames")  # never registered
+    garbage.parent.mkdir(parents=True)
+    garbage.write_bytes(b"not parquet at all")
+    with caplog.at_level("WARNING", logger="r2lpl.storage.catalog"):
+        assert cat.query("SELECT count(*) AS n FROM runs").column("n").to_pylist() == [1]  # every view made
+        rows = cat.query("SELECT path, count(*) AS n FROM mined_frames GROUP BY path").to_pylist()
+    assert rows == [{"path": whole.rel_path, "n": 2}]
+    assert any(cut.rel_path in m and "truncated" in m for m in caplog.messages), caplog.messages
+    assert any(garbage.name in m for m in cat.skipped) and len(cat.skipped) == 2
+    with cat.connect() as con:  # a notebook session too
+        assert con.execute("SELECT count(*) FROM mined_frames").fetchone()[0] == 2
+    cat.register_artifact("demo", 1, "mine", 1, "mined_frames", store.write_parquet(cut.rel_path, _mined(3)),
+                          "parquet", "k2", "v0")  # recomputed: back in the view
+    assert cat.query("SELECT count(*) AS n FROM mined_frames").column("n").to_pylist() == [5]
+
+
+_HELD_READER = """
+import sys, time
+from r2lpl.storage import catalog as catalog_lib
+with catalog_lib.Catalog(sys.argv[1]).connect() as con:
+    print(con.execute("SELECT count(*) FROM artifacts").fetchone()[0], flush=True)
+    time.sleep(float(sys.argv[2]))
+    print(con.execute("SELECT count(*) FROM artifacts").fetchone()[0], flush=True)
+"""
+
+
+def test_a_read_session_held_open_neither_stalls_nor_fails_the_writer(tmp_path) -> None:
+    store = store_lib.Store(tmp_path)
+    cat = catalog_lib.Catalog(tmp_path, lock_timeout_s=1.0)  # a writer that gives up after 1 s
+    _put(store, cat, 0, 2, shard=0)
+    reader = subprocess.Popen([sys.executable, "-c", _HELD_READER, str(tmp_path), "6"], stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        assert reader.stdout.readline().strip() == "1"
+        t0 = time.monotonic()
+        for i in range(1, 6):  # while the session is open, each write has 1 s to get the lock
+            _put(store, cat, 0, 2, shard=i, key=f"k{i}")
+            cat.stage_started("demo", 0, "mine", f"k{i}")
+        assert time.monotonic() - t0 < 5.0
+        assert reader.poll() is None, "the reader must still be holding its session"
+        # the reader's session keeps the catalog as of its start: one consistent state
+        assert reader.stdout.readline().strip() == "1"
+    finally:
+        reader.kill()
+        reader.wait()
+    assert cat.query("SELECT count(*) AS n FROM artifacts").column("n").to_pylist() == [6]  # a new session: all
+
+
+def test_an_attempt_left_running_by_a_killed_process_is_abandoned_by_the_next_attempt(tmp_path) -> None:
+    cat = catalog_lib.Catalog(tmp_path)
+    killed = subprocess.run([sys.executable, "-c", (
+        "import os, sys; from r2lpl.storage import catalog as c; "
+        "c.Catalog(sys.argv[1]).stage_started('demo', 1, 'rollout', 'k1', shard='0'); "
+        "os.kill(os.getpid(), 9)"), str(tmp_path)])
+    assert killed.returncode == -9
+    other = cat.stage_started("demo", 1, "rollout", "k2", shard="1")  # another shard: not its business
+    status = lambda: {r["id"]: r["status"]  # noqa: E731
+                      for r in cat.query("SELECT id, status FROM stage_runs").to_pylist()}
+    assert sorted(status().values()) == ["running", "running"]
+    again = cat.stage_started("demo", 1, "rollout", "k1", shard="0")
+    rows = cat.query("SELECT id, status, pid, host, abandoned, error FROM stage_runs ORDER BY id").to_pylist()
+    dead = rows[0]
+    assert dead["status"] == "abandoned" and dead["abandoned"] is not None and dead["pid"] > 0 and dead["host"]
+    assert "was gone" in dead["error"]
+    assert status()[other] == status()[again] == "running"  # live attempts of this process stay live
+
+    # a shard that could not record its end (the catalog locked too long) is given up, not live
+    def locked(*args, **kwargs):
+        raise catalog_lib.CatalogLockedError("locked")
+
+    cat._stage_finished = locked
+    with pytest.raises(catalog_lib.CatalogLockedError):
+        cat.stage_finished("demo", 1, "rollout", "k2", "failed", shard="1")
+    del cat._stage_finished
+    assert status()[other] == "running"
+    cat.stage_started("demo", 1, "rollout", "k2", shard="1")
+    assert status()[other] == "abandoned"
+    assert cat.abandon_dead("demo") == []  # nothing else is dead
