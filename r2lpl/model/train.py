@@ -265,9 +265,12 @@ def _train(train: samples_lib.SampleSet, val_samples, library, planner_cfg, cfg:
     result = PretrainResult(path, step, seen / num, step_loss, history, last["train_loss"], last["val_loss"],
                             last["val_top1"], train_top1, seen / max(train_seconds, 1e-9),
                             time.perf_counter() - t_start, num, num_skipped)
-    meta = {"stage": "pretrain", "train_config": dataclasses.asdict(cfg),
-            "result": {key: v for key, v in result.to_dict().items() if key != "step_loss"},
-            "step_loss": step_loss}
+    # No clock values and no paths in the file: the same inputs give the same bytes wherever the
+    # store lies (the timings are in the result, the log and the catalog's stage_runs).
+    unstable = ("step_loss", "seconds", "samples_per_s", "checkpoint_path")
+    kept = {key: v for key, v in result.to_dict().items() if key not in unstable}
+    kept["history"] = [{key: v for key, v in h.items() if key != "seconds"} for h in history]
+    meta = {"stage": "pretrain", "train_config": dataclasses.asdict(cfg), "result": kept, "step_loss": step_loss}
     checkpoint_lib.save_checkpoint(path, model, library, meta)
     return result
 

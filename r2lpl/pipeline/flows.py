@@ -197,9 +197,9 @@ def round_inputs_task(root: str, run: str, round_: int) -> Optional[RoundInputs]
 
 
 def _policy(root: str, checkpoint: common.ArtifactRef) -> str:
-    """The sim planner name of a checkpoint in the store."""
-    st, _ = common.open_store(root)
-    return f"checkpoint:{st.abspath(checkpoint.rel_path)}"
+    """The planner name of a checkpoint in the store: its store-relative path, so names, keys and
+    artifacts do not depend on where the store lies (evaluate_tasks.sim_planner resolves it)."""
+    return f"checkpoint:{checkpoint.rel_path}"
 
 
 def _status(results) -> str:

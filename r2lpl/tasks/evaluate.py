@@ -12,8 +12,11 @@
    earlier rounds, against the score it had right after learning them (forgetting as a number),
    ``evaluate/backward_transfer-<split>.parquet``.
 
-A trained policy is the planner ``checkpoint:<abs path>``; its file's sha256 goes into the keys
-through ``extra_inputs`` (the path alone stays the same when a round is retrained).
+A trained policy is the planner ``checkpoint:<path relative to the store>`` (names, keys and files
+then do not depend on where the store lies; `sim_planner` resolves it for the simulator); its
+file's sha256 goes into the keys through ``extra_inputs`` (the path alone stays the same when a
+round is retrained). In `scores`, a checkpoint planner's row has role ``policy``, a named
+planner's (the expert, idm, ...) ``reference``.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ STAGE = "evaluate"
 SHARD_STAGE = "evaluate-shard"
 SHARD_NAME = "rows"  # not a view's table name: shard files never show in the `metrics` view
 PROTOCOLS = {"log": "NR", "idm": "R"}  # agents mode -> the papers' protocol name
+CHECKPOINT_PREFIX = "checkpoint:"
 _SAFE = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
@@ -116,6 +120,20 @@ def plan_shards(index: Sequence[tuple[str, str]], count: int) -> list[Shard]:
     return [Shard(index=i, count=len(parts), scenario_ids=tuple(ids[j] for j in p)) for i, p in enumerate(parts)]
 
 
+def sim_planner(st, planner: str) -> str:
+    """The planner name the simulator loads: ``checkpoint:<rel>`` of a file in the store becomes
+    its absolute path there; any other name is returned as it is."""
+    if planner.startswith(CHECKPOINT_PREFIX):
+        path = planner[len(CHECKPOINT_PREFIX):]
+        if not posixpath.isabs(path):
+            try:
+                if st.exists(path):
+                    return f"{CHECKPOINT_PREFIX}{st.abspath(path)}"
+            except ValueError:  # not a store path (e.g. '../x.pt'): relative to the working folder
+                pass
+    return planner
+
+
 def shard_rows(scenario_set, case: EvalCase) -> pa.Table:
     """The `metrics` table rows (storage.schemas) of one shard, in the shard's order."""
     cfg = sim_runner.SimConfig(controller=case.controller, agents=case.agents)
@@ -133,8 +151,9 @@ def evaluate_shard(root: str, run: str, round_: int, scen: scenarios_task.Scenar
     def compute(key: str) -> list[common.ArtifactRef]:
         subset = scenarios_task.load_set(root, scen, list(shard.scenario_ids))
         rel = st.artifact_path(run, round_, SHARD_STAGE, SHARD_NAME, shard=tag)
+        rows = shard_rows(subset, case.model_copy(update={"planner": sim_planner(st, case.planner)}))
         return [common.register(cat, run=run, round_=round_, stage=SHARD_STAGE, shard=tag, name=SHARD_NAME,
-                                file=st.write_parquet(rel, shard_rows(subset, case)), key=key)]
+                                file=st.write_parquet(rel, rows), key=key)]
 
     section = {**case.model_dump(), "shard": shard.index, "shards": shard.count}
     res = common.run_stage(root, run=run, round_=round_, stage=SHARD_STAGE, section=section,

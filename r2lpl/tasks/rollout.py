@@ -206,20 +206,23 @@ def simulate_batch(index: int, scenarios: Sequence[types.Scenario], road_maps: d
 
 def rollout_policy(scenarios: Sequence[types.Scenario], road_maps: dict, policy: Any,
                    cfg: RolloutConfig = RolloutConfig(), logs_dir: str | os.PathLike | None = None,
-                   on_batch: Callable[[int], None] | None = None) -> RolloutOutput:
+                   on_batch: Callable[[int], None] | None = None, planner_name: str | None = None) -> RolloutOutput:
     """pi_r closed loop, NR, on ``scenarios`` (METHOD.md §4): ``policy`` is a checkpoint path or an
-    AnchorPolicy-like object. Logs are written to ``logs_dir`` when ``cfg.write_logs``."""
+    AnchorPolicy-like object. Logs are written to ``logs_dir`` when ``cfg.write_logs``.
+    ``planner_name`` is what the tables and logs call the policy (default: its own name, which
+    holds the path it was loaded from)."""
     policy = load_policy(policy)
+    name = planner_name or policy.name
     batches, steps, events, paths = [], [], [], []
     for i, chunk in enumerate(runner_lib.batches_by_map(scenarios, cfg.batch_size)):
         rb = simulate_batch(i, chunk, road_maps, policy, cfg)
         batches.append(rb)
         steps.append(steps_table(rb, cfg.mining))
-        events.append(events_table(rb, policy.name))
+        events.append(events_table(rb, name))
         if cfg.write_logs and logs_dir is not None:
             from r2lpl.sim import mcap_export
 
-            paths += mcap_export.write_drive_logs(rb.result, logs_dir, {"planner": policy.name, "controller":
+            paths += mcap_export.write_drive_logs(rb.result, logs_dir, {"planner": name, "controller":
                                                                         cfg.controller, "protocol": PROTOCOL})
         if on_batch:
             on_batch(len(chunk))
@@ -406,7 +409,7 @@ def rollout_shard(root: str, run: str, round_: int, scen: "scenarios_task.Scenar
         subset = scenarios_task.load_set(root, scen, list(shard.scenario_ids))
         logs_rel = f"{run}/round={round_}/{STAGE}/logs"
         out = rollout_policy(subset.scenarios, evaluation.road_maps_for(subset), st.abspath(checkpoint.rel_path),
-                             cfg, logs_dir=st.abspath(logs_rel))
+                             cfg, logs_dir=st.abspath(logs_rel), planner_name=f"checkpoint:{checkpoint.rel_path}")
         refs = []
         for table, name in ((out.steps, "rollout_steps"), (out.events, "rollout_events")):
             rel = st.artifact_path(run, round_, STAGE, name, shard=tag)
