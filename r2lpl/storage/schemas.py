@@ -99,7 +99,9 @@ METRICS = _schema("metrics", "One row per scenario of one closed-loop evaluation
 SCORES = _schema("scores", "One row per evaluated (split, protocol, planner): the benchmark summary.", [
     _f("split", pa.string(), "Scenario set evaluated, e.g. synth-val, synth-hard."),
     _f("protocol", pa.string(), "NR (non-reactive, log agents) or R (reactive, IDM agents)."),
-    _f("planner", pa.string(), "Planner name, e.g. 'checkpoint:<path>' for the round's policy."),
+    _f("planner", pa.string(), "Planner name: 'checkpoint:<path relative to the store>' for the round's policy."),
+    _f("role", pa.string(), "policy (the round's policy pi_r, a checkpoint) | reference (a named planner beside "
+       "it: the log-replay expert, idm, pdm, ...). Older files lack it: NULL.", True),
     _f("num_scenarios", pa.int64(), "Scenarios evaluated."),
     _f("score", pa.float64(), "Benchmark score = mean per-scenario score x 100."),
     *(_f(f"mean_{name}", pa.float64(), f"Mean of {name} over the scenarios.") for name in METRIC_NAMES),
@@ -138,7 +140,7 @@ ROLLOUT_EVENTS = _schema("rollout_events", "One row per scenario of pi_r's NR ro
     _f("batch_index", pa.int32(), "Lockstep batch of the shard the scenario was simulated in (tasks.rollout)."),
     _f("batch_row", pa.int32(), "Row of the scenario inside that batch."),
     _f("protocol", pa.string(), "NR (non-reactive, log agents)."),
-    _f("planner", pa.string(), "Planner name, 'checkpoint:<path>' for pi_r."),
+    _f("planner", pa.string(), "Planner name, 'checkpoint:<path relative to the store>' for pi_r."),
     _f("num_steps", pa.int32(), "Rows in rollout_steps: simulated steps up to and including t_F."),
     _f("failure_step", pa.int32(), "t_F, the first failure step; NULL if the rollout never failed.", True),
     _f("failure_kind", pa.string(), "collision (at fault) | off_road; NULL if the rollout never failed.", True),
@@ -217,7 +219,7 @@ BACKWARD_TRANSFER = _schema(
     "mined in an earlier round s < r (METHOD.md §6 forgetting; shard = '<split>').", [
         _f("split", pa.string(), "Scenario set evaluated (the rounds' set)."),
         _f("protocol", pa.string(), "NR or R."),
-        _f("planner", pa.string(), "The round-r policy, 'checkpoint:<path>'."),
+        _f("planner", pa.string(), "The round-r policy, 'checkpoint:<path relative to the store>'."),
         _f("source_round", pa.int32(), "Round s whose rollouts mined these scenarios (s < r)."),
         _f("num_scenarios", pa.int64(), "Distinct scenarios mined in round s."),
         _f("score", pa.float64(), "Round-r policy's benchmark score on them (mean per-scenario score x 100)."),

@@ -120,6 +120,11 @@ def plan_shards(index: Sequence[tuple[str, str]], count: int) -> list[Shard]:
     return [Shard(index=i, count=len(parts), scenario_ids=tuple(ids[j] for j in p)) for i, p in enumerate(parts)]
 
 
+def planner_role(planner: str) -> str:
+    """``policy`` for a checkpoint (the policy a round trains), ``reference`` for a named planner."""
+    return "policy" if planner.startswith(CHECKPOINT_PREFIX) else "reference"
+
+
 def sim_planner(st, planner: str) -> str:
     """The planner name the simulator loads: ``checkpoint:<rel>`` of a file in the store becomes
     its absolute path there; any other name is returned as it is."""
@@ -165,7 +170,8 @@ def evaluate_shard(root: str, run: str, round_: int, scen: scenarios_task.Scenar
 def scores_row(table: pa.Table, split: str, case: EvalCase) -> dict:
     """One `scores` row: the benchmark summary of a planner x protocol (sim.evaluation.summarise)."""
     s = evaluation.summarise(table)
-    return {"split": split, "protocol": case.protocol, "planner": case.planner, "num_scenarios": s["num_scenarios"],
+    return {"split": split, "protocol": case.protocol, "planner": case.planner, "role": planner_role(case.planner),
+            "num_scenarios": s["num_scenarios"],
             "score": s["score"], **{f"mean_{k}": v for k, v in s["metrics"].items()}}
 
 

@@ -58,10 +58,11 @@ def fake_run(root, run: str, variant: str, gain: float, rounds: int = 3) -> None
         rows = []
         for protocol in ("NR", "R"):
             score = 50.0 + gain * r - (3.0 if protocol == "R" else 0.0)
-            rows.append({"split": SPLIT, "protocol": protocol, "planner": planner, "num_scenarios": 14,
+            rows.append({"split": SPLIT, "protocol": protocol, "planner": planner, "role": "policy", "num_scenarios": 14,
                          "score": score, **{f"mean_{m}": score / 100 for m in schemas.METRIC_NAMES}})
             if r == 0:
-                rows.append({"split": SPLIT, "protocol": protocol, "planner": "log-replay", "num_scenarios": 14,
+                rows.append({"split": SPLIT, "protocol": protocol, "planner": "log-replay", "role": "reference",
+                             "num_scenarios": 14,
                              "score": 90.0, **{f"mean_{m}": 0.9 for m in schemas.METRIC_NAMES}})
             tag = evaluate_tasks.EvalCase(planner=planner, controller="lqr", agents="log" if protocol == "NR" else "idm",
                                           batch_size=1).tag

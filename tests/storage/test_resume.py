@@ -47,7 +47,7 @@ def test_code_version_hashes_the_sources(tmp_path) -> None:
 
 def _table(n: int) -> pa.Table:
     return schemas.conform("scores", pa.table(
-        {"split": ["synth-val"] * n, "protocol": ["NR"] * n, "planner": ["idm"] * n, "num_scenarios": [10] * n,
+        {"split": ["synth-val"] * n, "protocol": ["NR"] * n, "planner": ["idm"] * n, "role": ["reference"] * n, "num_scenarios": [10] * n,
          "score": [50.0] * n} | {f"mean_{m}": [1.0] * n for m in schemas.METRIC_NAMES}))
 
 

@@ -22,7 +22,7 @@ def store_dir(tmp_path):
     cat.register_run("demo", {"preset": "tiny"})
     for round_, score in ((0, 61.5), (1, 72.25)):
         t = schemas.conform("scores", pa.table(
-            {"split": ["synth-hard"], "protocol": ["NR"], "planner": [f"checkpoint:r{round_}.pt"],
+            {"split": ["synth-hard"], "protocol": ["NR"], "planner": [f"checkpoint:r{round_}.pt"], "role": ["policy"],
              "num_scenarios": [14], "score": [score]} | {f"mean_{m}": [0.9] for m in schemas.METRIC_NAMES}))
         rel = store.artifact_path("demo", round_, "evaluate", "scores", "synth-hard.NR")
         cat.register_artifact("demo", round_, "evaluate", "synth-hard.NR", "scores", store.write_parquet(rel, t),
