@@ -53,6 +53,7 @@ def setup_run(run: str, store: Optional[str], config: Optional[str], preset: Opt
     root = str(common.resolve_store(store))
     _, cat = common.open_store(root)
     cat.register_run(run, config_lib.config_json(cfg))
+    cat.abandon_dead(run)  # attempts a killed run left 'running' are not live
     return root, cfg
 
 

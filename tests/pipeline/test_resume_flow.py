@@ -121,6 +121,8 @@ def test_kill_9_of_the_flow_process_then_rerun_reuses_completed_shards(prefect_a
     counts = stage_counts(root)
     assert counts["cached"] == done and counts["completed"] == 6
     assert files_under(root, RUN) == reference
-    # the killed attempt stays visible as 'running' (nobody closed it), the re-run's rows are separate
-    t = catalog_lib.Catalog(root).query("SELECT count(*) AS n FROM stage_runs WHERE status = 'running'")
-    assert t.column("n")[0].as_py() >= 1
+    # the killed attempt is found by the re-run and marked abandoned (when found, which process); none is left running
+    cat = catalog_lib.Catalog(root)
+    assert cat.query("SELECT count(*) AS n FROM stage_runs WHERE status = 'running'").column("n")[0].as_py() == 0
+    dead = cat.query("SELECT pid, abandoned FROM stage_runs WHERE status = 'abandoned'").to_pylist()
+    assert dead and all(d["abandoned"] is not None and d["pid"] == proc.pid for d in dead), dead
