@@ -396,12 +396,13 @@ class Catalog:
 
     @contextlib.contextmanager
     def _session(self, read_only: bool, attach: bool = True, views: Sequence[str] = (),
-                 own_instance: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
+                 own_instance: bool = False, publish: bool = True) -> Iterator[duckdb.DuckDBPyConnection]:
         """A connection with the catalog attached as ``catalog`` and ``views`` made.
 
         Read-only sessions attach the readers' snapshot, never the catalog file, so they hold no
         lock a writer waits for. ``own_instance``: a DuckDB instance of its own (a long
-        notebook session must not hold the process-wide instance's lock either).
+        notebook session must not hold the process-wide instance's lock either). A write session
+        publishes the snapshot before it detaches (``publish=False``: it wrote nothing).
         """
         engine = _get_engine()
         lock = contextlib.nullcontext() if own_instance else engine.lock
@@ -423,7 +424,7 @@ class Catalog:
                         cur.execute(_DDL)
                         self._ready = True
                 yield cur
-                if attached and not read_only:
+                if attached and not read_only and publish:
                     cur.execute("USE memory")
                     self._publish(cur)
             finally:
@@ -438,7 +439,7 @@ class Catalog:
 
     def init(self) -> None:
         """Create the catalog file and its tables if missing (every write does this too)."""
-        with self._session(read_only=False):
+        with self._session(read_only=False, publish=not (self._ready and self.snapshot_path.is_file())):
             pass
 
     @contextlib.contextmanager
