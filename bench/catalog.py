@@ -50,7 +50,7 @@ def snapshot_cost(cat: catalog_lib.Catalog, repeats: int) -> dict:
     and of the publish alone, on the catalog as it is (interleaved: a load change hits both)."""
     bare = _NoSnapshot(cat.root)
     code = resume.code_version()
-    times: dict[str, list[float]] = {"with": [], "without": [], "publish": []}
+    times: dict[str, list[float]] = {"with": [], "without": [], "publish": [], "publish_cpu": []}
     for i in range(repeats):
         for name, c in (("with", cat), ("without", bare)):
             key = resume.stage_key("bench-snapshot", {"attempt": i, "who": name}, [], code)
@@ -60,9 +60,10 @@ def snapshot_cost(cat: catalog_lib.Catalog, repeats: int) -> dict:
             times[name].append((time.perf_counter() - t0) * 1e3)
         with bare._session(read_only=False) as cur:
             cur.execute("USE memory")
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), time.process_time()
             cat._publish(cur)
             times["publish"].append((time.perf_counter() - t0) * 1e3)
+            times["publish_cpu"].append((time.process_time() - cpu0) * 1e3)  # load-independent part
     med = {k: statistics.median(v) for k, v in times.items()}
     med["added"] = med["with"] - med["without"]
     med["bytes"] = cat.snapshot_path.stat().st_size
@@ -115,12 +116,14 @@ def main() -> None:
     print(f"disk: write + fsync {disk_ms:.2f} ms (register / fsync = {median_ms / disk_ms:.1f})")
     print(f"view query over {len(files)} files: {query_ms:.1f} ms (median of 10, views made per session)")
     print(f"readers' snapshot: +{snapshot['added']:.2f} ms per commit (stage completion {snapshot['with']:.2f} ms "
-          f"with it, {snapshot['without']:.2f} ms without; the publish alone {snapshot['publish']:.2f} ms; "
+          f"with it, {snapshot['without']:.2f} ms without; the publish alone {snapshot['publish']:.2f} ms, "
+          f"{snapshot['publish_cpu']:.2f} ms of it CPU; "
           f"file {snapshot['bytes'] / 1e6:.2f} MB for {total} artifacts)")
     _common.emit({"register_ms": round(staged["marginal"], 3), "stage_finish_ms": round(staged["finish_without"], 3),
                   "register_standalone_ms": round(median_ms, 3), "register_p90_ms": round(p90_ms, 3), "fsync_ms": round(disk_ms, 3), "register_cpu_ms": round(cpu_ms, 3),
                   "view_query_ms": round(query_ms, 1), "registrations": args.registrations,
                   "snapshot_ms": round(snapshot["added"], 3), "snapshot_publish_ms": round(snapshot["publish"], 3),
+                  "snapshot_publish_cpu_ms": round(snapshot["publish_cpu"], 3),
                   "commit_with_snapshot_ms": round(snapshot["with"], 3),
                   "commit_without_snapshot_ms": round(snapshot["without"], 3), "snapshot_bytes": snapshot["bytes"]})
 
