@@ -275,10 +275,13 @@ def _pid_alive(pid: int, pid_start: int | None) -> bool:
     now_start = _process_start(pid)
     if pid_start is not None and now_start is not None and now_start != pid_start:
         return False  # the pid now names another process
-    if pathlib.Path(f"/proc/{pid}/stat").is_file():
+    try:
         state = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-        return state != "Z"  # a zombie runs nothing
-    return True
+    except FileNotFoundError:
+        return now_start is None  # no /proc here (alive by os.kill), or it has just exited
+    except (OSError, IndexError):
+        return True
+    return state != "Z"  # a zombie runs nothing
 
 
 def _sql_str(s: str) -> str:
