@@ -246,6 +246,7 @@ def one_line(e: BaseException) -> str:
     return " ".join(out)
 
 
+_WARNED: set[tuple[pathlib.Path, str]] = set()  # (store, damaged-file warning) given by this process
 # Attempts this process started and has not finished: (catalog file, stage_runs id) -> key.
 _OPEN_ATTEMPTS: dict[tuple[str, int], str] = {}
 _OPEN_LOCK = threading.Lock()
@@ -515,7 +516,9 @@ class Catalog:
                 (damaged if why else files).append(why or path)
         for why in damaged:
             line = f"{why}; left out of the view {table} (the next run of its stage recomputes it)"
-            log.warning("%s", line)
+            # Once per process: the pipeline's own queries make every view, each time.
+            log.log(logging.DEBUG if (self.root, line) in _WARNED else logging.WARNING, "%s", line)
+            _WARNED.add((self.root, line))
             self.skipped.append(line)
         if not files:
             return None
