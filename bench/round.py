@@ -71,13 +71,9 @@ def main() -> None:
     over = (["rocl.evaluate_base=false", *args.overrides]
             + ([f"scenarios.path={args.scenarios.resolve()}"] if args.scenarios else []))
 
-    import os
-
     from r2lpl.pipeline import demo
 
-    server, env = demo.start_server(store)
-    try:
-        os.environ.update(env)
+    with demo.prefect_server(store):
         from r2lpl.pipeline import flows
         from r2lpl.storage import catalog as catalog_lib
 
@@ -98,8 +94,6 @@ def main() -> None:
             "SELECT stage, count(*) AS attempts, sum(epoch(ended - started)) AS busy_s, "
             "epoch(max(ended) - min(started)) AS span_s FROM stage_runs WHERE id > $first AND status = 'completed' "
             "GROUP BY stage ORDER BY min(id)", params={"first": first_id}).to_pylist()
-    finally:
-        demo.stop_server(server)
     kib = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
     print(f"round {args.round} ({args.preset}) on {args.scenarios or 'the preset set'}: {round_s:.1f} s "
           f"(pretrain first: {pretrain_s:.1f} s); scores {out['scores']}; store {store}")

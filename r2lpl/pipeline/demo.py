@@ -1,7 +1,9 @@
 """`make demo`: R²LPL end to end on the embedded synthetic benchmark, on a small budget.
 
 1. a local Prefect server on 127.0.0.1 (a free port; SQLite under ``<store>/.prefect``, analytics
-   and telemetry off), started here and stopped by pid at the end;
+   and telemetry off), started here, named in ``<store>/.prefect/demo-<pid>.pids`` while it runs
+   and stopped by pid at the end (after a ``kill -9`` of the demo, the next demo, `make serve`
+   or ``python -m r2lpl.pipeline.serve --stop`` stops it: pipeline.servers);
 2. the `rocl` loop flow, in this process, with the ``demo`` preset (pipeline.config): it
    generates the rounds' set (synth-hard, one per type) and the pretraining set (synth-train),
    pretrains the base pi_0 (round 0, with the expert's score beside it), then runs R rounds
@@ -16,13 +18,13 @@ complete stage, so an interrupted demo goes on where it stopped.
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import os
 import pathlib
-import socket
-import sys
 import time
+from typing import Annotated, Optional
 
+import typer
 from rich.console import Console
 from rich.table import Table
 
@@ -30,50 +32,15 @@ DEFAULT_STORE = pathlib.Path("runs")
 RUN = "demo"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+@contextlib.contextmanager
+def prefect_server(store: pathlib.Path):
+    """The demo's own Prefect server (API only, pipeline.servers.temporary_server); inside, this
+    process (and what it starts) talks to it: set before Prefect is first imported."""
+    from r2lpl.pipeline import servers
 
-
-def start_server(store: pathlib.Path) -> tuple[object, dict[str, str]]:
-    """A Prefect server for this process only (no UI); returns (process, the environment it needs)."""
-    from r2lpl.pipeline import serve
-
-    port = _free_port()
-    env = serve.prefect_env(store, port, ui=False)
-    home = pathlib.Path(env["PREFECT_HOME"])
-    home.mkdir(parents=True, exist_ok=True)
-    proc = serve._start([serve._prefect(), "server", "start", "--host", "127.0.0.1", "--port", str(port)], env,
-                        home / "demo-server.log")
-    try:
-        serve.wait_healthy(port, proc, home / "demo-server.log")
-    except BaseException:
-        serve.stop_pid(proc.pid)
-        raise
-    return proc, env
-
-
-def drain_prefect() -> None:
-    """Flush Prefect's log and event workers while the server still answers: after it stops they
-    retry at interpreter exit for minutes ("Error logging to API")."""
-    if "prefect" not in sys.modules:
-        return
-    from prefect.events.worker import EventsWorker
-    from prefect.logging.handlers import APILogWorker
-
-    for worker in (APILogWorker, EventsWorker):
-        try:
-            worker.drain_all(timeout=15)
-        except Exception:  # noqa: BLE001 — best effort: never hide the demo's own error
-            pass
-
-
-def stop_server(server) -> None:
-    from r2lpl.pipeline import serve
-
-    drain_prefect()
-    serve.stop_pid(server.pid)
+    with servers.temporary_server(store, "demo") as env:
+        os.environ.update(env)
+        yield env
 
 
 def round_table(store: pathlib.Path, run: str) -> tuple[Table, list[dict]]:
@@ -100,49 +67,52 @@ def round_table(store: pathlib.Path, run: str) -> tuple[Table, list[dict]]:
     return table, out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--store", type=pathlib.Path, default=DEFAULT_STORE, help="store folder (./runs)")
-    ap.add_argument("--run", default=RUN)
-    ap.add_argument("--preset", default="demo", help="run config preset (demo | tiny | cpu | paper)")
-    ap.add_argument("--rounds", type=int, default=None, help="R (default: the preset's rocl.rounds)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], help="section.field=value")
-    ap.add_argument("--report", type=pathlib.Path, default=None, help="report page (default <store>/<run>/report.html)")
-    args = ap.parse_args(argv)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+@app.command(help=__doc__)
+def main(
+    store: Annotated[pathlib.Path, typer.Option(help="Store folder (catalog + artifacts).")] = DEFAULT_STORE,
+    run: Annotated[str, typer.Option(help="Run id: the store folder the run writes under.")] = RUN,
+    preset: Annotated[str, typer.Option(help="Run config preset: demo | tiny | cpu | paper.")] = "demo",
+    rounds: Annotated[Optional[int], typer.Option(min=1, help="Last round R (default: the preset's rocl.rounds).")]
+    = None,
+    overrides: Annotated[Optional[list[str]], typer.Option(
+        "--set", help="Override: section.field=value (repeatable).")] = None,
+    report_path: Annotated[Optional[pathlib.Path], typer.Option(
+        "--report", help="Report page (default <store>/<run>/report.html).")] = None,
+) -> None:
     console = Console(width=120)
-    store = args.store.expanduser().resolve()
-    store.mkdir(parents=True, exist_ok=True)
+    overrides = list(overrides or [])
     t0 = time.perf_counter()
 
     from r2lpl.pipeline import config as config_lib
 
-    try:
-        cfg = config_lib.load_config(preset=args.preset, overrides=args.overrides)
+    try:  # the user's errors: one line, before a server starts or anything is written
+        cfg = config_lib.load_config(preset=preset, overrides=overrides)
+        config_lib.check_inputs(cfg)
     except config_lib.ConfigError as e:
-        console.print(f"[red]error:[/red] {e}")
-        return 2
-    rounds = args.rounds or cfg.rocl.rounds
+        console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        raise typer.Exit(2)
+    store = store.expanduser().resolve()
+    store.mkdir(parents=True, exist_ok=True)
+    rounds = rounds or cfg.rocl.rounds
     console.print(f"[bold]1. Prefect server[/bold] on 127.0.0.1 (home {store / '.prefect'})")
-    server, env = start_server(store)
-    try:
-        os.environ.update(env)  # before Prefect is imported: the flow runs against this server
+    with prefect_server(store):
         from r2lpl.pipeline import flows, report
 
-        console.print(f"[bold]2. rocl loop[/bold]: preset {args.preset}, variant {cfg.rocl.variant}, {rounds} rounds "
+        console.print(f"[bold]2. rocl loop[/bold]: preset {preset}, variant {cfg.rocl.variant}, {rounds} rounds "
                       f"on {cfg.scenarios.set_name} (pretraining on {cfg.pretrain.scenarios.set_name}) → {store}")
-        flows.rocl_loop(run=args.run, store=str(store), preset=args.preset, rounds=rounds, overrides=args.overrides)
+        flows.rocl_loop(run=run, store=str(store), preset=preset, rounds=rounds, overrides=overrides)
         elapsed = time.perf_counter() - t0
-        table, _ = round_table(store, args.run)
+        table, _ = round_table(store, run)
         console.print(table)
-        out = report.write_report(store, args.run, args.report or store / args.run / "report.html")
+        out = report.write_report(store, run, report_path or store / run / "report.html")
         console.print(f"[bold]3. report[/bold] {out}")
         console.print(f"demo done in {elapsed:.0f} s (rounds) / {time.perf_counter() - t0:.0f} s (all); "
                       f"query it: r2lpl sql --store {store} \"SELECT round, split, protocol, score FROM scores "
-                      f"WHERE run = '{args.run}' ORDER BY ALL\"")
-    finally:
-        stop_server(server)
-    return 0
+                      f"WHERE run = '{run}' ORDER BY ALL\"")
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    app()

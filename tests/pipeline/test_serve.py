@@ -43,7 +43,7 @@ def test_serve_runs_a_deployment_and_stops_everything(tiny_set_dir, tmp_path) ->
             time.sleep(0.5)
         pids = json.loads(ready.read_text())
         assert json.loads((store / ".prefect" / serve.PIDS_FILE).read_text()) == pids
-        started = [psutil.Process(pids["server"]), psutil.Process(pids["worker"])]
+        started = [psutil.Process(pids["server"]["pid"]), psutil.Process(pids["worker"]["pid"])]
 
         env = serve.prefect_env(store, port)
         overrides = json.dumps(tiny_overrides(tiny_set_dir, "evaluate.planners=[idm]"))
