@@ -31,7 +31,9 @@ class Agents(str, enum.Enum):
 
 
 def _fail(message: str) -> None:
-    console.print(f"[red]error:[/red] {message}")
+    from rich.markup import escape
+
+    console.print(f"[red]error:[/red] {escape(message)}", soft_wrap=True)  # one line, however narrow
     raise typer.Exit(2)
 
 
@@ -466,30 +468,49 @@ def _closed_loop_nr(scenario_set, checkpoint: pathlib.Path, workers: int, progre
     return result.summary
 
 
-flow_app = typer.Typer(help="Run a pipeline flow (Prefect) against a store: scenarios, evaluate, pretrain.",
+flow_app = typer.Typer(help="Run a pipeline flow (Prefect) against a store: scenarios, evaluate, pretrain, "
+                            "rocl (one ROCL round), rocl-loop (rounds 1..R).",
                        no_args_is_help=True)
 app.add_typer(flow_app, name="flow")
 StoreOpt = Annotated[Optional[pathlib.Path], typer.Option(
     "--store", envvar="R2LPL_STORE", help="Store folder (catalog + artifacts); default ./runs.")]
 ConfigOpt = Annotated[Optional[pathlib.Path], typer.Option(help="Run config, YAML or JSON (r2lpl.pipeline.config).")]
-PresetOpt = Annotated[Optional[str], typer.Option(help="tiny | cpu | paper (default: the file's, else cpu).")]
+PresetOpt = Annotated[Optional[str], typer.Option(
+    help="tiny | cpu | demo | paper (default: the file's, else cpu).")]
 RunOpt = Annotated[str, typer.Option(help="Run id: the store folder the run writes under.")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override: section.field=value (repeatable).")]
 DaskOpt = Annotated[Optional[str], typer.Option(help="tcp://HOST:PORT of a Dask scheduler (runner = dask).")]
 
 
 def _flow(name: str, **params) -> None:
+    import contextlib
     import json
+    import os
 
     from r2lpl.pipeline import config as config_lib
-    from r2lpl.pipeline import flows
+    from r2lpl.pipeline import servers
 
-    try:  # config errors are the user's: one line, before Prefect starts anything
-        config_lib.load_config(params["config"], preset=params["preset"], overrides=params["overrides"] or [])
+    try:  # the user's errors: one line, before a server starts or anything is written
+        cfg = config_lib.load_config(params["config"], preset=params["preset"], overrides=params["overrides"] or [])
+        config_lib.check_inputs(cfg)
     except config_lib.ConfigError as e:
         _fail(str(e))
+    servers.ensure_offline()  # before Prefect reads its settings
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    from r2lpl.pipeline import flows
+    from r2lpl.tasks import common
+
     params = {k: (str(v) if isinstance(v, pathlib.Path) else v) for k, v in params.items()}
-    result = getattr(flows, name)(**params)
+    with contextlib.ExitStack() as stack:
+        if not PREFECT_API_URL.value():  # no server given: our own, findable (pids file) and stopped at the end
+            store = common.resolve_store(params["store"])
+            console.print(f"starting a temporary Prefect server (home {servers.home_of(store)}; "
+                          f"set PREFECT_API_URL to use a running one)")
+            env = stack.enter_context(servers.temporary_server(store, "flow"))
+            os.environ.update({k: env[k] for k in ("PREFECT_API_URL", *servers.OFFLINE_ENV)})  # worker processes
+            stack.enter_context(temporary_settings({PREFECT_API_URL: env["PREFECT_API_URL"]}))
+        result = getattr(flows, name)(**params)
     out_console.print_json(json.dumps(result))
 
 
@@ -502,7 +523,8 @@ def flow_scenarios(store: StoreOpt = None, config: ConfigOpt = None, preset: Pre
 
 @flow_app.command("evaluate")
 def flow_evaluate(store: StoreOpt = None, config: ConfigOpt = None, preset: PresetOpt = None,
-                  run: RunOpt = "default", round_: Annotated[int, typer.Option("--round", min=0)] = 0,
+                  run: RunOpt = "default", round_: Annotated[int, typer.Option(
+                      "--round", min=0, help="Round whose artifacts the evaluation writes (0: before any ROCL round).")] = 0,
                   set_: SetOpt = None, dask_address: DaskOpt = None) -> None:
     """Sharded closed-loop evaluation; completed shards are reused on a re-run."""
     _flow("evaluate", run=run, store=store, config=config, preset=preset, round=round_, overrides=set_,
@@ -518,7 +540,8 @@ def flow_pretrain(store: StoreOpt = None, config: ConfigOpt = None, preset: Pres
 
 @flow_app.command("rocl")
 def flow_rocl(store: StoreOpt = None, config: ConfigOpt = None, preset: PresetOpt = None,
-              run: RunOpt = "default", round_: Annotated[int, typer.Option("--round", min=1)] = 1,
+              run: RunOpt = "default", round_: Annotated[int, typer.Option(
+                  "--round", min=1, help="Round r to run: it starts from round r-1's checkpoint and memory.")] = 1,
               set_: SetOpt = None, dask_address: DaskOpt = None) -> None:
     """One ROCL round (rollout, mine, retrieve, train, memory, evaluate) from round r-1's outputs."""
     _flow("rocl_round", run=run, store=store, config=config, preset=preset, round=round_, overrides=set_,

@@ -469,6 +469,21 @@ def _dig(d: dict, loc: tuple) -> bool:
     return True
 
 
+def check_inputs(cfg: RunConfig) -> None:
+    """Refuse, in one line, a config whose input files are not there: before a run starts a
+    server or writes anything (a missing set would otherwise fail only inside its stage)."""
+    sets = [("scenarios.path", cfg.scenarios.path), ("pretrain.scenarios.path", cfg.pretrain.scenarios.path)]
+    sets += [(f"rocl.splits.{i}.path", s.path) for i, s in enumerate(cfg.rocl.splits)]
+    for field, path in sets:
+        if path and not pathlib.Path(path).expanduser().is_dir():
+            raise ConfigError(f"{field}: {path}: no such scenario set folder; give an existing "
+                              f"FORMAT.md folder, or leave it unset to generate the split")
+    ckpt = cfg.pretrain.base_checkpoint
+    if ckpt and not pathlib.Path(ckpt).expanduser().is_file():
+        raise ConfigError(f"pretrain.base_checkpoint: {ckpt}: no such file; give a checkpoint .pt "
+                          f"(e.g. <store>/<run>/round=0/train/checkpoint.pt), or leave it unset to pretrain")
+
+
 def config_json(cfg: RunConfig) -> dict[str, Any]:
     """The resolved config as stored with the run (catalog ``runs`` table)."""
     return cfg.model_dump(mode="json")

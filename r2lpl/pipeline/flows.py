@@ -4,12 +4,16 @@ Each deployable flow resolves the run's config (preset → file → overrides), 
 the run in the catalog, and runs its stages as a subflow on the task runner the config
 chooses (threads, worker processes, or Dask): a flow's task runner is fixed when it starts,
 and the config is only known once the flow has its parameters. The stage flows read as the
-list of stages. Every future is resolved; a failed shard fails the flow, naming the shard.
+list of stages. Every future is resolved; a failed shard fails the flow, naming the shard, and
+the flow run's state message is one line: the failing stage and its error (`common.StageFailed`).
+Task runs in other processes (worker processes, Dask workers) report to the flow's own API
+(`remote_api`), never to a temporary server of their own.
 """
 
 from __future__ import annotations
 
-from typing import Optional
+import contextlib
+from typing import Iterator, Optional
 
 import pydantic
 from prefect import flow, task, unmapped
@@ -50,10 +54,41 @@ def setup_run(run: str, store: Optional[str], config: Optional[str], preset: Opt
     if dask_address:
         over += ["runner.task_runner=dask", f"runner.dask_address={dask_address}"]
     cfg = config_lib.load_config(config, preset=preset, overrides=over)
+    config_lib.check_inputs(cfg)  # before the store or the catalog is written
     root = str(common.resolve_store(store))
     _, cat = common.open_store(root)
     cat.register_run(run, config_lib.config_json(cfg))
     return root, cfg
+
+
+@contextlib.contextmanager
+def remote_api() -> Iterator[None]:
+    """Task runs in other processes get this flow's settings (Prefect serialises them with each
+    task); with no PREFECT_API_URL in them (the flow runs on Prefect's temporary server) every
+    worker process or Dask worker would start a temporary server of its own, one that outlives a
+    Dask worker's SIGTERM. So the flow's API URL goes into the settings they receive."""
+    from prefect.context import FlowRunContext
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    ctx = FlowRunContext.get()
+    url = getattr(getattr(ctx, "client", None), "api_url", None)
+    if PREFECT_API_URL.value() or not url:
+        yield
+        return
+    with temporary_settings({PREFECT_API_URL: str(url).rstrip("/")}):
+        yield
+
+
+def run_stages(stages, cfg: config_lib.RunConfig, *args, flow_run_name: Optional[str] = None):
+    """Run a stage flow on the configured task runner; a failure becomes one `StageFailed` line."""
+    options = {"task_runner": task_runner_for(cfg.runner)}
+    if flow_run_name:
+        options["flow_run_name"] = flow_run_name
+    with remote_api():
+        try:
+            return stages.with_options(**options)(*args)
+        except Exception as e:
+            raise common.StageFailed.of(e, stages.name) from e
 
 
 # ----------------------------------------------------------------------------- stage flows
@@ -97,7 +132,7 @@ def scenarios(run: str = "default", store: Optional[str] = None, config: Optiona
               dask_address: Optional[str] = None) -> dict:
     """Generate (or copy in) the run's scenario set and register it."""
     root, cfg = setup_run(run, store, config, preset, overrides, dask_address)
-    ref = scenarios_stages.with_options(task_runner=task_runner_for(cfg.runner))(root, run, cfg)
+    ref = run_stages(scenarios_stages, cfg, root, run, cfg)
     return ref.model_dump(mode="json")
 
 
@@ -107,7 +142,7 @@ def evaluate(run: str = "default", store: Optional[str] = None, config: Optional
              dask_address: Optional[str] = None) -> dict:
     """Closed-loop evaluation of the configured planners on the run's scenario set, sharded."""
     root, cfg = setup_run(run, store, config, preset, overrides, dask_address)
-    ref = evaluate_stages.with_options(task_runner=task_runner_for(cfg.runner))(root, run, round, cfg)
+    ref = run_stages(evaluate_stages, cfg, root, run, round, cfg)
     return ref.model_dump(mode="json")
 
 
@@ -117,7 +152,7 @@ def pretrain(run: str = "default", store: Optional[str] = None, config: Optional
              dask_address: Optional[str] = None) -> dict:
     """Anchors, expert samples and imitation pretraining of the base planner."""
     root, cfg = setup_run(run, store, config, preset, overrides, dask_address)
-    ref = pretrain_stages.with_options(task_runner=task_runner_for(cfg.runner))(root, run, cfg)
+    ref = run_stages(pretrain_stages, cfg, root, run, cfg)
     return ref.model_dump(mode="json")
 
 
@@ -309,8 +344,8 @@ def rocl_round(run: str = "default", store: Optional[str] = None, config: Option
     if round < 1:
         raise ValueError(f"round {round}: ROCL rounds count from 1 (round 0 is the pretrained base)")
     root, cfg = setup_run(run, store, config, preset, overrides, dask_address)
-    stages = rocl_round_stages.with_options(task_runner=task_runner_for(cfg.runner), flow_run_name=f"{run}-round-{round}")
-    return _round_summary(stages(root, run, round, cfg))
+    return _round_summary(run_stages(rocl_round_stages, cfg, root, run, round, cfg,
+                                     flow_run_name=f"{run}-round-{round}"))
 
 
 @flow(name="rocl")
@@ -325,6 +360,6 @@ def rocl_loop(run: str = "default", store: Optional[str] = None, config: Optiona
         raise ValueError(f"rounds {start}..{last}: give 1 <= start <= rounds")
     out = {}
     for r in range(start, last + 1):
-        stages = rocl_round_stages.with_options(task_runner=task_runner_for(cfg.runner), flow_run_name=f"{run}-round-{r}")
-        out[str(r)] = _round_summary(stages(root, run, r, cfg))
+        out[str(r)] = _round_summary(run_stages(rocl_round_stages, cfg, root, run, r, cfg,
+                                                flow_run_name=f"{run}-round-{r}"))
     return {"run": run, "rounds": out}

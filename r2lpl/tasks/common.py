@@ -152,6 +152,11 @@ def run_stage(root: str | os.PathLike, *, run: str, round_: int, stage: str, sec
     try:
         files = tuple(compute(key))
     except BaseException as e:  # files written so far stay unregistered: nothing will reuse them
+        if isinstance(e, Exception) and getattr(e, "stage", None) is None:
+            try:  # the innermost stage names the failure (it travels with the pickled exception)
+                e.stage = what
+            except AttributeError:
+                pass
         cat.stage_finished(run, round_, stage, key, "failed", error=f"{type(e).__name__}: {e}",
                            flow_run_id=frid, shard=shard)
         raise
@@ -164,12 +169,50 @@ def run_stage(root: str | os.PathLike, *, run: str, round_: int, stage: str, sec
 
 def resolve_all(futures: Sequence, labels: Sequence[str], what: str) -> list:
     """Every future's result, in order; if any failed, one error naming each failed one."""
-    results, failed = [], []
+    results, failed, stages = [], [], []
     for fut, label in zip(futures, labels, strict=True):
         try:
             results.append(fut.result())
         except BaseException as e:  # noqa: BLE001 — collected, re-raised below as one error
             failed.append(f"{label} ({type(e).__name__}: {e})")
+            stages.append(failed_stage(e))
     if failed:
-        raise RuntimeError(f"{len(failed)} of {len(labels)} {what} failed: " + "; ".join(failed))
+        err = RuntimeError(f"{len(failed)} of {len(labels)} {what} failed: " + "; ".join(failed))
+        err.stage = next((s for s in stages if s), what)
+        raise err
     return results
+
+
+MAX_MESSAGE_CHARS = 600
+
+
+def one_line(e: BaseException) -> str:
+    """``Type: message`` on one line (whitespace folded), at most MAX_MESSAGE_CHARS."""
+    text = f"{type(e).__name__}: {' '.join(str(e).split())}"
+    return text if len(text) <= MAX_MESSAGE_CHARS else text[:MAX_MESSAGE_CHARS - 1] + "…"
+
+
+def failed_stage(e: BaseException) -> str | None:
+    """The stage a failure came from (run_stage's label), along the exception's causes."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if getattr(e, "stage", None):
+            return e.stage
+        e = e.__cause__ or e.__context__
+    return None
+
+
+class StageFailed(RuntimeError):
+    """A flow's stage failed. Its message (the flow run's state message in Prefect's UI and
+    `prefect flow-run inspect`) is one line: the stage, then its error."""
+
+    def __init__(self, message: str, stage: str | None = None):
+        super().__init__(message)
+        self.stage = stage
+
+    @classmethod
+    def of(cls, e: BaseException, flow_name: str) -> "StageFailed":
+        stage = failed_stage(e)
+        where = f"stage {stage!r}" if stage else f"flow {flow_name!r}"
+        return cls(f"{where} failed: {one_line(e)}", stage)
