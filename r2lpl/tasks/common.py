@@ -17,6 +17,7 @@ import hashlib
 import logging
 import os
 import pathlib
+import time
 from typing import Callable, Iterable, Sequence
 
 import pydantic
@@ -30,6 +31,9 @@ LOG = logging.getLogger("r2lpl.tasks")
 _Pending = tuple[pathlib.Path, str, list[catalog_lib.ArtifactRecord]]  # catalog file, key, records
 _PENDING: contextvars.ContextVar[_Pending | None] = contextvars.ContextVar("r2lpl_pending_artifacts", default=None)
 DEFAULT_STORE = "runs"
+# The label of the stage attempt computing now (run_stage), for its progress lines.
+_LABEL: contextvars.ContextVar[str | None] = contextvars.ContextVar("r2lpl_stage_label", default=None)
+PROGRESS_EVERY_S = float(os.environ.get("R2LPL_PROGRESS_EVERY_S", "5"))  # one progress line per this many s
 
 
 class ArtifactRef(pydantic.BaseModel):
@@ -149,6 +153,7 @@ def run_stage(root: str | os.PathLike, *, run: str, round_: int, stage: str, sec
         log.warning("%s: recomputing: %s (key %s)", what, check.reason, key[:12])
     pending: list[catalog_lib.ArtifactRecord] = []
     token = _PENDING.set((cat.path, key, pending))
+    label_token = _LABEL.set(what)
     try:
         files = tuple(compute(key))
     except BaseException as e:  # files written so far stay unregistered: nothing will reuse them
@@ -162,9 +167,76 @@ def run_stage(root: str | os.PathLike, *, run: str, round_: int, stage: str, sec
         raise
     finally:
         _PENDING.reset(token)
+        _LABEL.reset(label_token)
     cat.stage_finished(run, round_, stage, key, "completed", flow_run_id=frid, shard=shard, artifacts=pending)
     log.info("%s: computed %d artifact(s) (key %s)", what, len(files), key[:12])
     return StageResult(stage=stage, key=key, status="completed", files=files)
+
+
+def _duration(seconds: float) -> str:
+    seconds = max(0, int(round(seconds)))
+    if seconds < 60:
+        return f"{seconds} s"
+    if seconds < 3600:
+        return f"{seconds // 60} min {seconds % 60:02d} s"
+    return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
+
+
+class Progress:
+    """A long stage's progress while it runs: ``label: done/total unit (pct), rate unit/s, ~time
+    left``, one line at most every ``every_s`` (and a last one when a line was printed before),
+    through the run logger: the console, and inside a Prefect task its task run logs (the UI).
+    A call costs a counter update and a clock read (under a microsecond); the throttle keeps the
+    logging out of the loop."""
+
+    def __init__(self, label: str, total: int, unit: str = "items", every_s: float | None = None,
+                 log: logging.Logger | logging.LoggerAdapter | None = None, clock: Callable[[], float] = time.monotonic):
+        self.label, self.total, self.unit = label, max(int(total), 0), unit
+        self.every_s = PROGRESS_EVERY_S if every_s is None else every_s
+        self.log = log or logger()
+        self.clock = clock
+        self.start = self.last = clock()
+        self.done = 0
+        self.lines = 0
+        self.extra = ""
+
+    def __call__(self, n: int = 1) -> None:
+        self.advance(n)
+
+    def advance(self, n: int = 1) -> None:
+        self.update(self.done + n)
+
+    def update(self, done: int, extra: str = "") -> None:
+        """Set the count (e.g. the optimiser step); ``extra`` is appended to the line (a loss)."""
+        self.done = done
+        if extra:
+            self.extra = extra
+        now = self.clock()
+        finished = self.total and done >= self.total
+        if now - self.last >= self.every_s or (finished and self.lines):
+            self.last = now
+            self.lines += 1
+            self.log.info("%s", self.line(now))
+            if finished:
+                self.lines = 0  # one last line only
+
+    def line(self, now: float | None = None) -> str:
+        elapsed = (self.clock() if now is None else now) - self.start
+        rate = self.done / elapsed if elapsed > 0 else 0.0
+        pct = f" ({100 * self.done / self.total:.0f} %)" if self.total else ""
+        if self.total and self.done >= self.total:
+            left = f"done in {_duration(elapsed)}"
+        elif rate > 0 and self.total:
+            left = f"~{_duration((self.total - self.done) / rate)} left"
+        else:
+            left = "time left unknown"
+        extra = f", {self.extra}" if self.extra else ""
+        return f"{self.label}: {self.done}/{self.total or '?'} {self.unit}{pct}, {rate:.3g} {self.unit}/s, {left}{extra}"
+
+
+def progress(total: int, unit: str = "items", label: str | None = None) -> Progress:
+    """A `Progress` for the stage computing now (named by its run_stage label)."""
+    return Progress(label or _LABEL.get() or "stage", total, unit)
 
 
 def resolve_all(futures: Sequence, labels: Sequence[str], what: str) -> list:

@@ -119,7 +119,8 @@ def plan_shards(index: Sequence[tuple[str, str]], count: int) -> list[Shard]:
 def shard_rows(scenario_set, case: EvalCase) -> pa.Table:
     """The `metrics` table rows (storage.schemas) of one shard, in the shard's order."""
     cfg = sim_runner.SimConfig(controller=case.controller, agents=case.agents)
-    table = evaluation.evaluate_set(scenario_set, case.planner, cfg, batch_size=case.batch_size).table
+    table = evaluation.evaluate_set(scenario_set, case.planner, cfg, batch_size=case.batch_size,
+                                    on_batch=common.progress(len(scenario_set), "scenarios")).table
     return schemas.conform("metrics", table)
 
 

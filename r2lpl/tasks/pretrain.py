@@ -121,7 +121,8 @@ def expert_samples_of(scenario_set, library, cfg: "config_lib.PretrainConfig"):
 
     return samples.expert_samples(scenario_set, library, planner_config(cfg.preset, library).features,
                                   targets.TargetConfig(strategy=cfg.target_strategy),
-                                  stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers)
+                                  stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers,
+                                  on_batch=common.progress(len(scenario_set), "scenarios"))
 
 
 def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, anchors_ref: common.ArtifactRef,
@@ -203,11 +204,17 @@ def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_
         planner_cfg = planner_config(cfg.preset, library)
         work = pathlib.Path(st.abspath(rel)).with_name(f".pretrain-{key[:12]}")
         shutil.rmtree(work, ignore_errors=True)
+        steps = common.progress(0, "steps", label="pretrain training")
+
+        def on_step(info: dict) -> None:
+            steps.total = info["total_steps"]
+            steps.update(info["step"], f"loss {info['loss']:.4f}")
+
         result = train.pretrain(samples.SampleSet.load(st.abspath(samples_train.rel_path)),
                                 samples.SampleSet.load(st.abspath(samples_val.rel_path)) if samples_val else None,
                                 library, planner_cfg,
                                 train_config(cfg), work,
-                                on_progress=None)
+                                on_progress=on_step)
         log.info("pretrain: %d steps, train loss %.4f, %.0f samples/s", result.steps, result.train_loss,
                  result.samples_per_s)
         os.replace(result.checkpoint_path, st.abspath(rel))  # same folder tree: an atomic rename

@@ -18,7 +18,7 @@ Writes ``retrieve/targets-<tag>.parquet`` (storage.schemas ``targets``) and the 
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -116,10 +116,11 @@ def _expert_future_ego(scene: retrieve_lib.SceneState) -> np.ndarray:
 def retrieve_frames(scenarios: Sequence[types.Scenario], road_maps: dict, steps: pa.Table, events: pa.Table,
                     mined: pa.Table, library: anchors_lib.AnchorLibrary, cfg: retrieve_lib.RetrievalConfig,
                     feature_cfg: features_lib.FeatureConfig, sample_prefix: str = "", sample_path: str | None = None,
-                    contexts: list[BatchContext] | None = None
+                    contexts: list[BatchContext] | None = None, on_frame: Callable[[int], None] | None = None
                     ) -> tuple[pa.Table, samples_lib.SampleSet, retrieve_lib.RetrievalCounts]:
     """Targets rows (one per mined frame, discarded ones included) and the SampleSet of the kept
-    ones, for the mined frames of ``scenarios`` (others in ``mined`` are ignored)."""
+    ones, for the mined frames of ``scenarios`` (others in ``mined`` are ignored); ``on_frame(1)``
+    after each frame."""
     contexts = contexts if contexts is not None else rebuild_batches(scenarios, road_maps, steps, events)
     wanted = {s.scenario_id for s in scenarios}
     frames = [f for f in mined.to_pylist() if f["scenario_id"] in wanted]
@@ -150,6 +151,8 @@ def retrieve_frames(scenarios: Sequence[types.Scenario], road_maps: dict, steps:
                 if isinstance(out, retrieve_lib.RetrievedTarget):
                     kept.append((scene, out, f))
                     kept_rows.append(b)
+                if on_frame:
+                    on_frame(1)
             if kept:
                 obs = rollout_lib.observation_at(batch, t, ctx.ego_states, ctx.ego_track, rows=kept_rows)
                 feats = features_lib.build_features(obs, feature_cfg)
@@ -260,10 +263,14 @@ def retrieve_shard(root: str, run: str, round_: int, scen: "scenarios_task.Scena
         model, library, _ = checkpoint_lib.load_checkpoint(st.abspath(checkpoint.rel_path))
         subset = scenarios_task.load_set(root, scen, list(shard.scenario_ids))
         samples_rel = st.artifact_path(run, round_, STAGE, "samples", shard=tag, ext="npz")
+        mined_t = st.read_parquet(mined_ref.rel_path)
+        ids = set(shard.scenario_ids)
+        frames = sum(1 for s in mined_t.column("scenario_id").to_pylist() if s in ids)
         table, samples, _ = retrieve_frames(
             subset.scenarios, evaluation.road_maps_for(subset), st.read_parquet(steps_ref[0].rel_path),
-            st.read_parquet(events_ref[0].rel_path), st.read_parquet(mined_ref.rel_path), library, cfg,
-            model.cfg.features, sample_prefix=f"{run}/{round_}", sample_path=samples_rel)
+            st.read_parquet(events_ref[0].rel_path), mined_t, library, cfg,
+            model.cfg.features, sample_prefix=f"{run}/{round_}", sample_path=samples_rel,
+            on_frame=common.progress(frames, "mined frames"))
         rel = st.artifact_path(run, round_, STAGE, "targets", shard=tag)
         refs = [common.register(cat, run=run, round_=round_, stage=STAGE, shard=tag, name="targets",
                                 file=st.write_parquet(rel, table), key=key)]

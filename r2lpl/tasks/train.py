@@ -107,7 +107,13 @@ def train_policy(root: str, run: str, round_: int, checkpoint: common.ArtifactRe
                                  f"checkpoint {checkpoint.rel_path} was trained with {library.id}")
         if not cfg.expert_only and (new is None or not new.has_positive.any()):
             return _unchanged(st, cat, key, run, round_, checkpoint, model, library, cfg)
-        result = lpl.train_round(model, new, mem_samples, response, expert_set, cfg)
+        steps = common.progress(0, "steps")
+
+        def on_step(info: dict) -> None:
+            steps.total = info["total_steps"]
+            steps.update(info["step"], f"loss {info['loss']:.4f}")
+
+        result = lpl.train_round(model, new, mem_samples, response, expert_set, cfg, on_progress=on_step)
         summary = result.summary()
         common.logger().info("train round %d: %d steps, %.1f epochs, %.0f samples/s, final loss %.4f", round_,
                              result.steps, result.epochs, result.samples_per_s, summary["final_loss"] or float("nan"))

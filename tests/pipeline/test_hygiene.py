@@ -164,3 +164,40 @@ def test_a_failed_flow_names_the_stage_and_its_error_in_one_line(prefect_api, ti
     msg = state.message
     assert "\n" not in msg and "stage 'idm/perfect/NR shard 1 of 1' failed" in msg, msg
     assert "ValueError: injected failure with a second line" in msg, msg
+
+
+# ----------------------------------------------------------------------------- progress (item 7)
+
+
+def test_progress_lines_go_to_the_task_run_log(prefect_api) -> None:
+    import logging
+
+    from prefect import flow, task
+
+    from r2lpl.tasks import common
+
+    records: list[logging.LogRecord] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            records.append(record)
+
+    @task
+    def work() -> None:
+        p = common.Progress("retrieve shard 1 of 1", 3, "mined frames", every_s=0.0)
+        for _ in range(3):
+            p.advance()
+
+    @flow
+    def long_work() -> None:
+        work()
+
+    handler = Keep()
+    logging.getLogger("prefect.task_runs").addHandler(handler)  # the logger whose records the UI shows
+    try:
+        long_work()
+    finally:
+        logging.getLogger("prefect.task_runs").removeHandler(handler)
+    lines = [r.getMessage() for r in records if "retrieve shard" in r.getMessage()]
+    assert lines[-1].startswith("retrieve shard 1 of 1: 3/3 mined frames (100 %)"), lines
+    assert all(getattr(r, "task_run_id", None) for r in records if "retrieve shard" in r.getMessage())

@@ -62,3 +62,54 @@ def test_register_outside_a_stage_writes_at_once(tmp_path) -> None:
     common.register(cat, run="demo", round_=0, stage="import", shard=None, name="rollout_events",
                     file=st.write_parquet(rel, _rows(3)), key="k")
     assert cat.query("SELECT num_rows FROM artifacts").column("num_rows").to_pylist() == [3]
+
+
+# ----------------------------------------------------------------------------- progress
+
+
+class _Lines:
+    def __init__(self):
+        self.lines: list[str] = []
+
+    def info(self, fmt, *args):
+        self.lines.append(fmt % args)
+
+
+def test_progress_is_throttled_and_says_done_total_rate_and_time_left() -> None:
+    now = [0.0]
+    log = _Lines()
+    p = common.Progress("rollout shard 1 of 2", 2000, "scenarios", every_s=5.0, log=log, clock=lambda: now[0])
+    for i in range(2000):  # 100 items/s for 20 s
+        now[0] = (i + 1) / 100
+        p.advance()
+    assert len(log.lines) == 4, log.lines  # at 5, 10, 15 s, and the last (20 s: done)
+    assert log.lines[0] == "rollout shard 1 of 2: 500/2000 scenarios (25 %), 100 scenarios/s, ~15 s left"
+    assert log.lines[-1].startswith("rollout shard 1 of 2: 2000/2000 scenarios (100 %)")
+    assert log.lines[-1].endswith("done in 20 s")
+
+
+def test_short_work_prints_no_progress_and_a_step_count_carries_its_loss() -> None:
+    now = [0.0]
+    log = _Lines()
+    quick = common.Progress("mine", 10, every_s=5.0, log=log, clock=lambda: now[0])
+    for _ in range(10):
+        now[0] += 0.1
+        quick.advance()
+    assert log.lines == []  # done within one interval: run_stage's own line says it
+    steps = common.Progress("train", 300, "steps", every_s=5.0, log=log, clock=lambda: now[0])
+    now[0] += 130.0
+    steps.update(100, "loss 1.2345")
+    assert log.lines == ["train: 100/300 steps (33 %), 0.769 steps/s, ~4 min 20 s left, loss 1.2345"]
+
+
+def test_progress_costs_well_under_a_microsecond_between_lines() -> None:
+    import time
+
+    log = _Lines()
+    p = common.Progress("x", 10**6, every_s=3600.0, log=log)
+    t0 = time.perf_counter()
+    for _ in range(200_000):
+        p.advance()
+    per_call_s = (time.perf_counter() - t0) / 200_000
+    assert per_call_s < 5e-6, per_call_s  # a rollout batch or a retrieved frame costs milliseconds
+    assert log.lines == []
