@@ -190,8 +190,15 @@ class RolloutConfig(_Section):
 
     controller: Literal["lqr", "perfect"] = "lqr"
     batch_size: int = pydantic.Field(64, ge=1)  # scenarios in lockstep, one map per batch
-    write_logs: bool = False  # MCAP drive log per scenario under rollout/logs/ (~0.3 s each)
+    # MCAP drive logs under rollout/logs/ (~0.3 s each): none | mined (the scenarios with a mined
+    # frame: the drives worth opening in Foxglove) | all; true/false mean all/none
+    write_logs: Literal["none", "mined", "all"] = "mined"
     shards: int = pydantic.Field(4, ge=1)  # rollout and retrieval fan out over the same shards
+
+    @pydantic.field_validator("write_logs", mode="before")
+    @classmethod
+    def _switch(cls, v: Any) -> Any:
+        return ("all" if v else "none") if isinstance(v, bool) else v
 
 
 class MineConfig(_Section):

@@ -7,7 +7,8 @@ Sections, after the paper's figures and tables:
 4. backward transfer — the policy on the scenarios earlier rounds mined (forgetting);
 5. variants — runs sharing the run's prefix, or those given (Table IV);
 6. worst scenarios — the last policy's lowest-scoring scenarios, drawn (Fig. 5/6) when
-   `r2lpl.tasks.pictures` provides the drawings;
+   `r2lpl.tasks.pictures` provides the drawings, and links to the rollouts' MCAP drives of the
+   mined scenarios (open in Foxglove; relative to the page, so they work beside the store);
 7. stage timing — stage_runs of the run.
 
 Pictures are matplotlib PNGs inlined as base64 ``data:`` URIs; the page loads nothing else (no
@@ -23,6 +24,7 @@ import importlib
 import io
 import json
 import math
+import os
 import pathlib
 from typing import Any, Callable, Optional, Sequence
 
@@ -169,6 +171,32 @@ def worst_scenarios(cat, run: str, split: str, protocol: str = "NR", limit: int 
         FROM metrics m, last WHERE m.run = $run AND m.round = last.round AND m.shard LIKE $pattern ESCAPE '!'
         ORDER BY m.score, m.scenario_id LIMIT $limit""",
                 run=run, pattern=f"{split}.{protocol}.checkpoint!_%", limit=limit)
+
+
+def mcap_drives(cat, run: str) -> list[dict]:
+    """The rollouts' MCAP drive logs of the run (the current registration of each file)."""
+    return rows(cat, "SELECT round, name AS scenario_id, path FROM artifacts a WHERE run = $run AND stage = 'rollout' "
+                     "AND format = 'mcap' AND id = (SELECT max(id) FROM artifacts b WHERE b.path = a.path) "
+                     "ORDER BY round, name", run=run)
+
+
+def drive_links(cat, run: str, link_dir: pathlib.Path | None) -> str:
+    """Per round, a link to each mined scenario's drive (relative to ``link_dir``, the page's folder)."""
+    drives = mcap_drives(cat, run)
+    if not drives:
+        return ('<p class="note">no MCAP drives in the store (rollout.write_logs = none, or no round mined '
+                "anything)</p>")
+    out = ['<p class="note">The rollouts of the mined scenarios as MCAP drives: open them in Foxglove '
+           "(docs/foxglove.md).</p><ul>"]
+    for rnd in sorted({d["round"] for d in drives}):
+        links = []
+        for d in (d for d in drives if d["round"] == rnd):
+            target = pathlib.Path(cat.root) / d["path"]
+            href = os.path.relpath(target, link_dir) if link_dir is not None else target.resolve().as_uri()
+            links.append(f'<a href="{html.escape(pathlib.Path(href).as_posix())}">{html.escape(d["scenario_id"])}</a>')
+        out.append(f"<li>round {rnd}: {', '.join(links)}</li>")
+    out.append("</ul>")
+    return "".join(out)
 
 
 def stage_timing(cat, run: str) -> list[dict]:
@@ -370,8 +398,9 @@ def variants_rows(scores: list[dict], runs: Sequence[str]) -> tuple[list[dict], 
     return out, rounds
 
 
-def build_report(store: str | pathlib.Path, run: str, compare: Sequence[str] | None = None) -> str:
-    """The report page of ``run`` as one HTML string."""
+def build_report(store: str | pathlib.Path, run: str, compare: Sequence[str] | None = None,
+                 link_dir: pathlib.Path | None = None) -> str:
+    """The report page of ``run`` as one HTML string (file links relative to ``link_dir``)."""
     cat = catalog_lib.Catalog(store)
     info = run_info(cat, run)
     policy = policy_scores(cat, run)
@@ -439,6 +468,9 @@ def build_report(store: str | pathlib.Path, run: str, compare: Sequence[str] | N
                      "(a mined state and its candidates: Fig. 5) and <code>rollout_strip_figure(steps, targets, "
                      "scenario, road_map, out)</code> (a rollout and its mined states: Fig. 6).</div>")
 
+    parts.append("<h3>drives of the mined scenarios (MCAP)</h3>")
+    parts.append(drive_links(cat, run, link_dir))
+
     parts.append("<h2>7. Stage timing</h2>")
     parts.append(html_table(stage_timing(cat, run), [("round", "round"), ("stage", "stage"), ("computed", "computed"),
                                                      ("reused", "reused"), ("failed", "failed"), ("seconds", "seconds")],
@@ -451,5 +483,6 @@ def build_report(store: str | pathlib.Path, run: str, compare: Sequence[str] | N
 def write_report(store: str | pathlib.Path, run: str, out: str | pathlib.Path,
                  compare: Optional[Sequence[str]] = None) -> pathlib.Path:
     """Write the page atomically; returns its path."""
-    return atomic.write_text(out, build_report(store, run, compare))
+    out = pathlib.Path(out)
+    return atomic.write_text(out, build_report(store, run, compare, link_dir=out.resolve().parent))
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+from typing import Sequence
 
 import numpy as np
 import scipy.spatial
@@ -93,7 +94,7 @@ def _boxes(tr: types.Trajectory, idx) -> mcap_log.Boxes:
 
 
 def drive_logs(result: runner.SimulationResult, metadata: dict[str, str] | None = None,
-               map_margin_m: float | None = MAP_MARGIN_M) -> list[mcap_log.DriveLog]:
+               map_margin_m: float | None = MAP_MARGIN_M, rows: Sequence[int] | None = None) -> list[mcap_log.DriveLog]:
     """One DriveLog per scenario of the batch: its own steps (0 … num_steps-1) and objects,
     and its map cropped to ``map_margin_m`` around every valid ego, logged-ego and object position
     (None: the whole map). ``metadata`` (e.g. planner, controller) goes into each log."""
@@ -101,6 +102,8 @@ def drive_logs(result: runner.SimulationResult, metadata: dict[str, str] | None 
     out = []
     velocity = result.ego_states[..., controller_lib.StateIndex.VELOCITY]  # (B, T)
     for b, scenario in enumerate(batch.scenarios):
+        if rows is not None and b not in rows:
+            continue
         o, n_obj = int(batch.offset[b]), scenario.num_objects
         steps = slice(o, o + scenario.num_steps)
         simulated = result.simulated[b, steps].copy()
@@ -137,8 +140,10 @@ def drive_logs(result: runner.SimulationResult, metadata: dict[str, str] | None 
 
 
 def write_drive_logs(result: runner.SimulationResult, out_dir: str | os.PathLike,
-                     metadata: dict[str, str] | None = None) -> list[pathlib.Path]:
-    """Write ``<out_dir>/<scenario_id>.mcap`` for every scenario of the batch (atomic each)."""
+                     metadata: dict[str, str] | None = None, rows: Sequence[int] | None = None) -> list[pathlib.Path]:
+    """Write ``<out_dir>/<scenario_id>.mcap`` for every scenario of the batch (or those of the
+    batch ``rows``), atomic each."""
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    return [mcap_log.write_drive(out / f"{log.scenario_id}.mcap", log) for log in drive_logs(result, metadata)]
+    return [mcap_log.write_drive(out / f"{log.scenario_id}.mcap", log)
+            for log in drive_logs(result, metadata, rows=None if rows is None else set(rows))]

@@ -10,7 +10,9 @@
    "stops" there) and ``rollout_events`` (a row per scenario: t_F and its kind, and the
    full-length closed-loop NR score and metrics — the round's NR evaluation of pi_r; the
    simulator always drives whole scenarios, only the recorded rows stop at t_F);
-4. optional MCAP drive logs per scenario (``rollout/logs/<scenario_id>.mcap``).
+4. MCAP drive logs (``rollout/logs/<scenario_id>.mcap``, open in Foxglove): by default of the
+   mined scenarios (``write_logs = "mined"``: the drives a user wants to look at), or of every
+   scenario (``"all"``), or none (``"none"``).
 
 `observation_at` rebuilds the exact Observation the policy saw at a step from the batch's log
 and the rollout's ego states (NR objects are the log, so nothing else is needed).
@@ -47,6 +49,7 @@ STAGE = "rollout"
 MINE_STAGE = "mine"
 PROTOCOL = "NR"
 SI = controller_lib.StateIndex
+WRITE_LOGS = ("none", "mined", "all")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,10 +58,14 @@ class RolloutConfig:
 
     controller: str = "lqr"
     batch_size: int = 64  # scenarios simulated in lockstep (one map per batch)
-    write_logs: bool = False  # MCAP drive log per scenario (~0.3 s each)
+    write_logs: str = "mined"  # MCAP drive logs: none | mined (scenarios with a mined frame) | all (~0.3 s each)
     mining: mine_lib.MiningConfig = mine_lib.MiningConfig()
 
     def __post_init__(self) -> None:
+        if isinstance(self.write_logs, bool):  # the former switch: true = every scenario
+            object.__setattr__(self, "write_logs", "all" if self.write_logs else "none")
+        if self.write_logs not in WRITE_LOGS:
+            raise ValueError(f"rollout write_logs {self.write_logs!r}: choose one of {WRITE_LOGS}")
         if self.controller not in runner_lib.CONTROLLERS:
             raise ValueError(f"rollout controller {self.controller!r}: choose one of {runner_lib.CONTROLLERS}")
         if self.batch_size < 1:
@@ -192,7 +199,7 @@ def simulate_batch(index: int, scenarios: Sequence[types.Scenario], road_maps: d
     batch = runner_lib.make_batch(scenarios, road_maps)
     rec = RecordingPolicy(policy)
     result = runner_lib.simulate(batch, rec, runner_lib.SimConfig(controller=cfg.controller, agents="log",
-                                                                  record_plans=cfg.write_logs))
+                                                                  record_plans=cfg.write_logs != "none"))
     sig, mined = mine_lib.mine_rollouts(result, cfg.mining)
     kinds: list[str | None] = []
     for b, t_f in enumerate(mined.first_failure.tolist()):
@@ -208,7 +215,7 @@ def rollout_policy(scenarios: Sequence[types.Scenario], road_maps: dict, policy:
                    cfg: RolloutConfig = RolloutConfig(), logs_dir: str | os.PathLike | None = None,
                    on_batch: Callable[[int], None] | None = None) -> RolloutOutput:
     """pi_r closed loop, NR, on ``scenarios`` (METHOD.md §4): ``policy`` is a checkpoint path or an
-    AnchorPolicy-like object. Logs are written to ``logs_dir`` when ``cfg.write_logs``."""
+    AnchorPolicy-like object. Drive logs go to ``logs_dir`` as ``cfg.write_logs`` says."""
     policy = load_policy(policy)
     batches, steps, events, paths = [], [], [], []
     for i, chunk in enumerate(runner_lib.batches_by_map(scenarios, cfg.batch_size)):
@@ -216,11 +223,14 @@ def rollout_policy(scenarios: Sequence[types.Scenario], road_maps: dict, policy:
         batches.append(rb)
         steps.append(steps_table(rb, cfg.mining))
         events.append(events_table(rb, policy.name))
-        if cfg.write_logs and logs_dir is not None:
+        if cfg.write_logs != "none" and logs_dir is not None:
             from r2lpl.sim import mcap_export
 
-            paths += mcap_export.write_drive_logs(rb.result, logs_dir, {"planner": policy.name, "controller":
-                                                                        cfg.controller, "protocol": PROTOCOL})
+            rows = None if cfg.write_logs == "all" else sorted(set(rb.mined.row.tolist()))
+            if rows is None or rows:
+                paths += mcap_export.write_drive_logs(rb.result, logs_dir, {"planner": policy.name, "controller":
+                                                                            cfg.controller, "protocol": PROTOCOL},
+                                                      rows=rows)
         if on_batch:
             on_batch(len(chunk))
     steps_t = pa.concat_tables(steps) if steps else schemas.empty("rollout_steps")
@@ -406,7 +416,8 @@ def rollout_shard(root: str, run: str, round_: int, scen: "scenarios_task.Scenar
         subset = scenarios_task.load_set(root, scen, list(shard.scenario_ids))
         logs_rel = f"{run}/round={round_}/{STAGE}/logs"
         out = rollout_policy(subset.scenarios, evaluation.road_maps_for(subset), st.abspath(checkpoint.rel_path),
-                             cfg, logs_dir=st.abspath(logs_rel))
+                             cfg, logs_dir=st.abspath(logs_rel),
+                             on_batch=common.progress(len(subset.scenarios), "scenarios"))
         refs = []
         for table, name in ((out.steps, "rollout_steps"), (out.events, "rollout_events")):
             rel = st.artifact_path(run, round_, STAGE, name, shard=tag)

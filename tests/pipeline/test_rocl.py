@@ -3,6 +3,8 @@ every stage's artifacts in the catalog, round 2 built on round 1's outputs, resu
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from r2lpl.pipeline import config as config_lib
@@ -106,6 +108,14 @@ def test_report_of_real_rounds(two_rounds, tmp_path) -> None:
     figures = page.count("<figure>")
     assert images == 2 + figures and (figures > 0 or "was ever mined" in page)  # Fig. 5/6 when drawable
     assert f"{SET} · NR" in page and "<td>2</td>" in page
+    # the rollouts wrote MCAP drives of the mined scenarios (rollout.write_logs = mined, the
+    # default), and the page links each of them, relative to its own folder
+    cat = catalog_lib.Catalog(root)
+    mined = cat.query(f"SELECT DISTINCT round, scenario_id FROM mined_frames WHERE run = '{RUN}' ORDER BY ALL").to_pylist()
+    drives = report.mcap_drives(cat, RUN)
+    assert mined and [(d["round"], d["scenario_id"]) for d in drives] == [(m["round"], m["scenario_id"]) for m in mined]
+    hrefs = re.findall(r'href="([^"]+\.mcap)"', page)
+    assert len(hrefs) == len(drives) and all((tmp_path / h).resolve().is_file() for h in hrefs), hrefs
     if test_report.browser() is not None:
         assert test_report.images_in_browser(page, tmp_path) == (images, images)
 

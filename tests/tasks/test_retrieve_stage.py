@@ -91,7 +91,7 @@ def test_road_mode_is_a_config_switch(stages) -> None:
     assert mine.MiningConfig(**config_lib.MineConfig().model_dump()) == mine.MiningConfig()
     r = config_lib.RolloutConfig()
     assert (r.controller, r.batch_size, r.write_logs) == (rollout.RolloutConfig().controller,
-                                                          rollout.RolloutConfig().batch_size, False)
+                                                          rollout.RolloutConfig().batch_size, "mined")
 
 
 def test_a_retrieved_sample_holds_the_state_the_policy_was_in_at_that_step(stages) -> None:
