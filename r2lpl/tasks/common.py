@@ -186,7 +186,7 @@ class Progress:
     """A long stage's progress while it runs: ``label: done/total unit (pct), rate unit/s, ~time
     left``, one line at most every ``every_s`` (and a last one when a line was printed before),
     through the run logger: the console, and inside a Prefect task its task run logs (the UI).
-    A call costs a counter update and a clock read (under a microsecond); the throttle keeps the
+    A call costs a counter update and a clock read (about a microsecond); the throttle keeps the
     logging out of the loop."""
 
     def __init__(self, label: str, total: int, unit: str = "items", every_s: float | None = None,

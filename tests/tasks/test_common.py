@@ -102,7 +102,7 @@ def test_short_work_prints_no_progress_and_a_step_count_carries_its_loss() -> No
     assert log.lines == ["train: 100/300 steps (33 %), 0.769 steps/s, ~4 min 20 s left, loss 1.2345"]
 
 
-def test_progress_costs_well_under_a_microsecond_between_lines() -> None:
+def test_progress_costs_microseconds_between_lines() -> None:
     import time
 
     log = _Lines()
