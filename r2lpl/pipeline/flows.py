@@ -21,6 +21,7 @@ from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
 
 from r2lpl.pipeline import config as config_lib
+from r2lpl.pipeline import servers
 from r2lpl.storage import resume
 from r2lpl.tasks import common
 from r2lpl.tasks import evaluate as evaluate_tasks
@@ -31,6 +32,12 @@ from r2lpl.tasks import retrieve_stage as retrieve_tasks
 from r2lpl.tasks import rollout as rollout_tasks
 from r2lpl.tasks import scenarios as scenarios_tasks
 from r2lpl.tasks import train as train_tasks
+
+
+# Flows called from Python with no PREFECT_API_URL run on Prefect's own temporary server, which
+# (like the Dask workers of a local cluster) inherits this environment: analytics off unless the
+# user said otherwise, so that it sends no telemetry heartbeat.
+servers.ensure_offline(override=False)
 
 
 def task_runner_for(cfg: config_lib.RunnerConfig) -> TaskRunner:

@@ -52,10 +52,13 @@ def offline_env() -> dict[str, str]:
     return dict(OFFLINE_ENV)
 
 
-def ensure_offline(environ: dict | os._Environ = os.environ) -> None:
+def ensure_offline(environ: dict | os._Environ = os.environ, override: bool = True) -> None:
     """Put the offline settings into ``environ`` (this process's by default): servers Prefect
-    starts from here (and the processes they start) inherit them."""
-    environ.update(OFFLINE_ENV)
+    starts from here (its own temporary one too) and the processes they start inherit them.
+    ``override=False`` keeps a value the user set (importing the flows does that)."""
+    for k, v in OFFLINE_ENV.items():
+        if override or k not in environ:
+            environ[k] = v
 
 
 def home_of(store: pathlib.Path) -> pathlib.Path:

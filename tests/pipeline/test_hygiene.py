@@ -73,6 +73,19 @@ def test_telemetry_is_off_in_every_environment_we_give_prefect(prefect_api, monk
     assert seen == servers.OFFLINE_ENV
 
 
+def test_importing_the_flows_turns_telemetry_off_for_prefects_own_temporary_server(tmp_path) -> None:
+    # flows called from Python with no server run on Prefect's temporary one, started with this
+    # process's environment: before, it sent a telemetry heartbeat ("Failed to send telemetry")
+    code = ("import os\n"
+            f"for k in {sorted(servers.OFFLINE_ENV)!r}: os.environ.pop(k, None)\n"
+            "os.environ['DO_NOT_TRACK'] = '0'  # a user's own choice is kept\n"
+            "import r2lpl.pipeline.flows\n"
+            f"print({{k: os.environ.get(k) for k in {sorted(servers.OFFLINE_ENV)!r}}})")
+    res = subprocess.run([sys.executable, "-c", code], cwd=servers.REPO, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert eval(res.stdout.strip().splitlines()[-1]) == {**servers.OFFLINE_ENV, "DO_NOT_TRACK": "0"}
+
+
 # ----------------------------------------------------------------------------- pids files
 
 
