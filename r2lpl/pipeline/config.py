@@ -190,8 +190,15 @@ class RolloutConfig(_Section):
 
     controller: Literal["lqr", "perfect"] = "lqr"
     batch_size: int = pydantic.Field(64, ge=1)  # scenarios in lockstep, one map per batch
-    write_logs: bool = False  # MCAP drive log per scenario under rollout/logs/ (~0.3 s each)
+    # MCAP drive logs under rollout/logs/ (~0.3 s each): none | mined (the scenarios with a mined
+    # frame: the drives worth opening in Foxglove) | all; true/false mean all/none
+    write_logs: Literal["none", "mined", "all"] = "mined"
     shards: int = pydantic.Field(4, ge=1)  # rollout and retrieval fan out over the same shards
+
+    @pydantic.field_validator("write_logs", mode="before")
+    @classmethod
+    def _switch(cls, v: Any) -> Any:
+        return ("all" if v else "none") if isinstance(v, bool) else v
 
 
 class MineConfig(_Section):
@@ -467,6 +474,21 @@ def _dig(d: dict, loc: tuple) -> bool:
             return False
         node = node[p]
     return True
+
+
+def check_inputs(cfg: RunConfig) -> None:
+    """Refuse, in one line, a config whose input files are not there: before a run starts a
+    server or writes anything (a missing set would otherwise fail only inside its stage)."""
+    sets = [("scenarios.path", cfg.scenarios.path), ("pretrain.scenarios.path", cfg.pretrain.scenarios.path)]
+    sets += [(f"rocl.splits.{i}.path", s.path) for i, s in enumerate(cfg.rocl.splits)]
+    for field, path in sets:
+        if path and not pathlib.Path(path).expanduser().is_dir():
+            raise ConfigError(f"{field}: {path}: no such scenario set folder; give an existing "
+                              f"FORMAT.md folder, or leave it unset to generate the split")
+    ckpt = cfg.pretrain.base_checkpoint
+    if ckpt and not pathlib.Path(ckpt).expanduser().is_file():
+        raise ConfigError(f"pretrain.base_checkpoint: {ckpt}: no such file; give a checkpoint .pt "
+                          f"(e.g. <store>/<run>/round=0/train/checkpoint.pt), or leave it unset to pretrain")
 
 
 def config_json(cfg: RunConfig) -> dict[str, Any]:

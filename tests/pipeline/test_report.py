@@ -134,7 +134,7 @@ def hostile_run(root) -> None:
           fake_table("metrics", 2, scenario_id=[HOSTILE_SCENARIO, "s1"], scenario_type="<i>stop</i>",
                      score=[0.1, 0.2]), shard=f"{SPLIT}.{tag}")
     write(st, cat, "evil", 1, "evaluate", "scores", schemas.conform("scores", pa.Table.from_pylist(
-        [{"split": SPLIT, "protocol": "NR", "planner": planner, "num_scenarios": 2, "score": 15.0,
+        [{"split": SPLIT, "protocol": "NR", "planner": planner, "role": "policy", "num_scenarios": 2, "score": 15.0,
           **{f"mean_{m}": 0.15 for m in schemas.METRIC_NAMES}}])), shard=SPLIT)
 
 
