@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP) browser
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest --durations=15
 
 # The report test opens the page in a real headless browser. Where none is on PATH and this is
 # a Debian machine we may install on, take chromium from the distribution; otherwise that one

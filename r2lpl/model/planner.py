@@ -44,11 +44,20 @@ class PlannerConfig:
     bias: bool = True  # biases in Linear and LayerNorm (nanoGPT's switch: off is faster on CPU,
     # where a Linear's bias costs a full extra pass over the (B, K, D) activations)
     query_chunk: int = 65536  # anchor-query rows (B x K) per decoder pass: bounds activation memory
+    # The ego token's inputs (issue 17, PlanTF's finding): with ego_history False it sees only the
+    # current frame (pose, velocity) and the dynamics, not the 2 s of its own past, which a planner
+    # otherwise extrapolates instead of reading the scene (the copycat shortcut). In training, each
+    # sample's kinematic state (velocity of every ego frame, speed, acceleration, steering) is
+    # zeroed with probability ego_state_dropout, so the pose and the scene must carry the decision.
+    ego_history: bool = True
+    ego_state_dropout: float = 0.0
     features: features_lib.FeatureConfig = features_lib.FeatureConfig()
 
     def __post_init__(self) -> None:
         if self.hidden % self.heads:
             raise ValueError(f"PlannerConfig: hidden {self.hidden} is not divisible by heads {self.heads}")
+        if not 0.0 <= self.ego_state_dropout <= 1.0:
+            raise ValueError(f"PlannerConfig: ego_state_dropout must lie in [0, 1], got {self.ego_state_dropout}")
 
     @staticmethod
     def preset(name: str) -> "PlannerConfig":
@@ -248,11 +257,27 @@ class AnchorPlanner(nn.Module):
         t = self.frame_time.expand(*motion.shape[:-1]).unsqueeze(-1)
         return torch.cat([motion / scale, t], -1)
 
+    def ego_inputs(self, f: features_lib.SceneFeatures) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The ego token's inputs: motion (B, T, 6), its mask (B, T) and dynamics (B, 3), after
+        `ego_history` (only the current frame kept) and, in training, `ego_state_dropout`."""
+        motion, mask, dyn = f.ego_history, f.ego_history_mask, f.ego_dynamics
+        if not self.cfg.ego_history:
+            now = torch.zeros_like(mask)
+            now[:, -1] = True
+            mask = mask & now
+        p = self.cfg.ego_state_dropout
+        if self.training and p > 0.0:
+            drop = torch.rand(motion.shape[0], device=motion.device) < p  # (B,) per sample
+            kinematic = motion.new_tensor([0.0, 0.0, 0.0, 0.0, 1.0, 1.0]).bool()  # vx, vy of each frame
+            motion = motion.masked_fill(drop[:, None, None] & kinematic, 0.0)
+            dyn = dyn.masked_fill(drop[:, None], 0.0)
+        return motion, mask, dyn
+
     def encode_scene(self, f: features_lib.SceneFeatures) -> tuple[torch.Tensor, torch.Tensor]:
         """Scene tokens (B, N, D) after the encoder and their validity (B, N)."""
-        dyn = f.ego_dynamics / f.ego_dynamics.new_tensor([SPEED_SCALE_MPS, SPEED_SCALE_MPS, 1.0])
-        ego = self.ego_enc(self._motion_points(f.ego_history)[:, None], f.ego_history_mask[:, None],
-                           dyn[:, None])  # (B, 1, D)
+        motion, mask, dyn = self.ego_inputs(f)
+        dyn = dyn / dyn.new_tensor([SPEED_SCALE_MPS, SPEED_SCALE_MPS, 1.0])
+        ego = self.ego_enc(self._motion_points(motion)[:, None], mask[:, None], dyn[:, None])  # (B, 1, D)
         agents = self.agent_enc(self._motion_points(f.agents), f.agents_mask, f.agent_size / SIZE_SCALE_M)
         agents = agents + self.agent_type(f.agent_type)  # (B, A, D)
         lane_pts = torch.cat([f.lanes / f.lanes.new_tensor([POS_SCALE_M, POS_SCALE_M, 1.0, 1.0]),

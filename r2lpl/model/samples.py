@@ -23,8 +23,12 @@ import numpy as np
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import features as features_lib
 from r2lpl.model import io as io_lib
+from r2lpl.model import perturb as perturb_lib
 from r2lpl.model import targets as targets_lib
+from r2lpl.sim import controller as controller_lib
 from r2lpl.sim import evaluation, planners, runner, types
+
+StateIndex = controller_lib.StateIndex
 
 DEFAULT_BATCH_SIZE = 64  # scenarios simulated in lockstep (as evaluation.evaluate_set)
 _FEATURE_PREFIX = "features."
@@ -168,11 +172,13 @@ class ExpertRecorder:
     privileged = True
 
     def __init__(self, library: anchors_lib.AnchorLibrary, feature_cfg: features_lib.FeatureConfig,
-                 target_cfg: targets_lib.TargetConfig, stride_steps: int = 5):
+                 target_cfg: targets_lib.TargetConfig, stride_steps: int = 5,
+                 perturb_cfg: perturb_lib.PerturbConfig = perturb_lib.PerturbConfig()):
         if stride_steps < 1:
             raise ValueError(f"stride_steps must be at least 1, got {stride_steps}")
         self.expert = planners.LogReplayPlanner()
         self.library, self.feature_cfg, self.target_cfg = library, feature_cfg, target_cfg
+        self.perturb_cfg = perturb_cfg
         self.stride_steps = int(stride_steps)
         self.parts: list[SampleSet] = []
         self._batch: Any = None
@@ -185,17 +191,25 @@ class ExpertRecorder:
     def plan(self, obs: planners.Observation) -> planners.PlannedTrajectory:
         plan = self.expert.plan(obs)
         if (obs.step - self._batch.start) % self.stride_steps == 0 and obs.active.any():
-            self.parts.append(self._record(obs, plan))
+            rows = np.flatnonzero(obs.active)
+            # The expert's future is its plan: the log (obs.expert_future), carried on at the last
+            # logged velocity where the log ends within 4 s (as log replay drives it).
+            future_map = plan.poses[rows][:, _anchor_columns(plan.times_s)]
+            self.parts.append(self._record(obs, rows, np.asarray(obs.ego_state, np.float64)[rows], future_map))
+            if self.perturb_cfg.fraction > 0:
+                moved = self._perturbed(obs, rows, future_map)
+                if moved is not None:
+                    self.parts.append(moved)
         return plan
 
-    def _record(self, obs: planners.Observation, plan: planners.PlannedTrajectory) -> SampleSet:
-        rows = np.flatnonzero(obs.active)
+    def _record(self, obs: planners.Observation, rows: np.ndarray, ego_state: np.ndarray,
+                future_map: np.ndarray, rejoin_s: float = 0.0) -> SampleSet:
+        """Samples of scenes ``rows`` at their ego states (len(rows), 7), ``obs`` being the
+        observation at those states; the target is the logged future (map frame) in their ego
+        frame, rejoined from the state over rejoin_s (`perturb.rejoining_future`; 0: as is)."""
         feats = features_lib.build_features(obs, self.feature_cfg).take(rows)
-        ego_state = np.asarray(obs.ego_state, np.float64)[rows]
-        # The expert's future is its plan: the log (obs.expert_future), carried on at the last
-        # logged velocity where the log ends within 4 s (as log replay drives it).
-        future_map = plan.poses[rows][:, _anchor_columns(plan.times_s)]
         future = anchors_lib.to_ego_frame(future_map, ego_state[:, :3])
+        future = perturb_lib.rejoining_future(future, ego_state[:, StateIndex.VELOCITY], rejoin_s)
         agents = obs.objects_future.map(lambda a: a[rows])
         ids, scores = targets_lib.expert_targets(
             ego_state, future, agents, np.asarray(obs.categories)[rows], [obs.maps[b] for b in rows],
@@ -206,13 +220,30 @@ class ExpertRecorder:
                          (obs.step - self._batch.offset[rows]).astype(np.int64), ego_state,
                          future.astype(np.float32), library_id=self.library.id)
 
+    def _perturbed(self, obs: planners.Observation, rows: np.ndarray, future_map: np.ndarray
+                   ) -> SampleSet | None:
+        """Perturbed copies (`perturb`) of the chosen states among ``rows``: the ego moved, the
+        scene re-centred on it, the target rejoining the log; a move into another box is dropped."""
+        cfg = self.perturb_cfg
+        steps = obs.step - self._batch.offset[rows]
+        ids = [self._batch.scenarios[b].scenario_id for b in rows]
+        chosen, offsets = perturb_lib.draw_offsets(ids, steps, cfg)
+        new = perturb_lib.perturb_states(np.asarray(obs.ego_state, np.float64)[rows], offsets)
+        chosen &= ~perturb_lib.collides_now(new, obs.agents.map(lambda a: np.asarray(a)[rows, :, -1]))
+        if not chosen.any():
+            return None
+        keep = rows[chosen]
+        moved_obs = perturb_lib.perturbed_observation(obs, keep, new[chosen])
+        return self._record(moved_obs, keep, new[chosen], future_map[chosen], cfg.rejoin_s)
+
 
 def _chunk_samples(scenarios: list[types.Scenario], maps: dict[str, types.MapData],
                    library: anchors_lib.AnchorLibrary, feature_cfg: features_lib.FeatureConfig,
-                   target_cfg: targets_lib.TargetConfig, stride_steps: int) -> SampleSet | None:
+                   target_cfg: targets_lib.TargetConfig, stride_steps: int,
+                   perturb_cfg: perturb_lib.PerturbConfig = perturb_lib.PerturbConfig()) -> SampleSet | None:
     """Samples of one batch of scenarios sharing one map (in a worker process or not)."""
     road_maps = evaluation.road_maps_for(types.ScenarioSet(scenarios, maps))
-    recorder = ExpertRecorder(library, feature_cfg, target_cfg, stride_steps)
+    recorder = ExpertRecorder(library, feature_cfg, target_cfg, stride_steps, perturb_cfg)
     runner.simulate(runner.make_batch(scenarios, road_maps), recorder, runner.SimConfig(controller="perfect"))
     return SampleSet.concat(recorder.parts) if recorder.parts else None
 
@@ -220,16 +251,18 @@ def _chunk_samples(scenarios: list[types.Scenario], maps: dict[str, types.MapDat
 def expert_samples(scenario_set: types.ScenarioSet, library: anchors_lib.AnchorLibrary,
                    feature_cfg: features_lib.FeatureConfig, target_cfg: targets_lib.TargetConfig,
                    stride_steps: int = 5, workers: int = 1, batch_size: int = DEFAULT_BATCH_SIZE,
-                   on_batch: Callable[[int], None] | None = None) -> SampleSet:
+                   on_batch: Callable[[int], None] | None = None,
+                   perturb_cfg: perturb_lib.PerturbConfig = perturb_lib.PerturbConfig()) -> SampleSet:
     """Expert-state samples of every scenario, every stride_steps steps of the closed loop.
 
     Scenarios are simulated in batches per map (as `evaluation.evaluate_set`), optionally in
     ``workers`` forked processes; the result is ordered by (scenario in the set, step) whatever
     the workers, so it is the same for any ``workers``. on_batch(n) after each batch of n scenarios.
+    With perturb_cfg.fraction > 0 a perturbed copy of the chosen states follows each state.
     """
     chunks = runner.batches_by_map(scenario_set.scenarios, batch_size)
-    args = [(c, {c[0].map_id: scenario_set.maps[c[0].map_id]}, library, feature_cfg, target_cfg, stride_steps)
-            for c in chunks]
+    args = [(c, {c[0].map_id: scenario_set.maps[c[0].map_id]}, library, feature_cfg, target_cfg, stride_steps,
+             perturb_cfg) for c in chunks]
     parts: list[SampleSet | None] = [None] * len(chunks)
     if workers <= 1:
         for i, a in enumerate(args):

@@ -101,7 +101,9 @@ def rollout_many(ego_states: np.ndarray, anchors_map_frame: np.ndarray, anchor_t
                  num_steps: int, dt: float, controller: str = "lqr") -> scorer_lib.CandidateRollout:
     """`scorer.rollout_candidates` for S states at once: ego_states (S, 7), anchors (S, C, H, 3)
     -> rollout fields (S, C, T, ...). The tracker acts row by row, so one (S*C)-row call per
-    step equals S separate calls (tested) at a fraction of the Python overhead."""
+    step (`scorer.track_plans`, the loop rollout_candidates runs) gives S separate calls' rows
+    at a fraction of the Python overhead: bit for bit for S = 1, within 1e-12 otherwise (numpy's
+    vectorised loops may round differently for other array lengths on some CPUs; tested)."""
     ego_states = np.asarray(ego_states, dtype=np.float64)
     anchors = np.asarray(anchors_map_frame, dtype=np.float64)
     s, c = anchors.shape[:2]
@@ -113,10 +115,7 @@ def rollout_many(ego_states: np.ndarray, anchors_map_frame: np.ndarray, anchor_t
     state = np.repeat(ego_states, c, axis=0)  # (S*C, 7), row s*C + c
     flat = anchors.reshape(s * c, *anchors.shape[2:])
     times = np.asarray(anchor_times_s, dtype=np.float64)
-    out = np.zeros((s * c, num_steps, controller_lib.NUM_STATES))
-    for k in range(num_steps):
-        state = controller_lib.track(state, flat, times - k * dt, dt)
-        out[:, k] = state
+    out = scorer_lib.track_plans(state, flat, times, num_steps, dt)
     out = out.reshape(s, c, num_steps, controller_lib.NUM_STATES)
     si = controller_lib.StateIndex
     return scorer_lib.CandidateRollout(out[..., si.X:si.HEADING + 1], out[..., si.VELOCITY],

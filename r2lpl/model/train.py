@@ -25,6 +25,7 @@ from r2lpl import atomic
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import checkpoint as checkpoint_lib
 from r2lpl.model import losses
+from r2lpl.model import perturb as perturb_lib
 from r2lpl.model import planner as planner_lib
 from r2lpl.model import samples as samples_lib
 from r2lpl.model import targets as targets_lib
@@ -108,6 +109,21 @@ PRESET_OVERRIDES: dict[str, dict] = {
 }
 
 
+# Per preset, the state perturbation of the pretraining samples (model.perturb, issue 17).
+PRESET_PERTURB: dict[str, perturb_lib.PerturbConfig] = {
+    "tiny": perturb_lib.PerturbConfig(),
+    "cpu": perturb_lib.PerturbConfig(),
+    "paper": perturb_lib.PerturbConfig(),
+}
+
+
+def preset_perturb_config(preset: str) -> perturb_lib.PerturbConfig:
+    """The PerturbConfig a preset's pretraining samples are made with (PRESET_PERTURB)."""
+    if preset not in PRESET_PERTURB:
+        raise ValueError(f"unknown preset {preset!r}: choose one of {', '.join(PRESET_PERTURB)}")
+    return PRESET_PERTURB[preset]
+
+
 def preset_train_config(preset: str, **overrides) -> TrainConfig:
     """TrainConfig for a planner preset (PRESET_OVERRIDES), then ``overrides`` (None = keep)."""
     if preset not in PRESET_OVERRIDES:
@@ -169,6 +185,21 @@ def evaluate(model: torch.nn.Module, sample_set: samples_lib.SampleSet, num_anch
         hits += int((model(feats.take(idx)).argmax(dim=1) == teacher[idx]).sum())  # (B, K) logits
     model.train(was_training)
     return loss_sum / sample_set.size, hits / sample_set.size
+
+
+def kinematic_baseline_top1(train: samples_lib.SampleSet, val: samples_lib.SampleSet) -> float:
+    """Open-loop top-1 of a planner that sees only its own motion: each validation sample takes
+    the teacher of the training sample nearest in standardised [speed, acceleration, steering]
+    (1-nearest neighbour). A scene model that does not beat it has learnt to extrapolate."""
+    import scipy.spatial
+
+    tr, va = train.take(train.has_positive), val.take(val.has_positive)
+    if tr.size == 0 or va.size == 0:
+        return float("nan")
+    x = tr.features.ego_dynamics.astype(np.float64)
+    mu, sd = x.mean(0), x.std(0) + 1e-9
+    _, nearest = scipy.spatial.cKDTree((x - mu) / sd).query((va.features.ego_dynamics - mu) / sd)
+    return float(np.mean(tr.teacher[nearest] == va.teacher))
 
 
 # --------------------------------------------------------------------------- training
@@ -305,9 +336,11 @@ def pretrain_from_scenarios(train_set: types.ScenarioSet, val_set: types.Scenari
                             out_dir: str | pathlib.Path, train_cfg: TrainConfig, stride_steps: int = 5,
                             workers: int = 1, target_cfg: targets_lib.TargetConfig = targets_lib.TargetConfig(),
                             on_stage: Callable[[str, int], Callable[[int], None] | None] | None = None,
-                            on_progress: Callable[[dict], None] | None = None) -> dict:
+                            on_progress: Callable[[dict], None] | None = None,
+                            perturb_cfg: perturb_lib.PerturbConfig | None = None) -> dict:
     """The pretraining stage: OUT/anchors.npz (K of the preset, from train_set), expert samples
-    of train_set (validation samples from val_set, else from held-out training scenarios),
+    of train_set (with perturbed copies per perturb_cfg, default the preset's PRESET_PERTURB;
+    validation samples from val_set, else from held-out training scenarios, never perturbed),
     OUT/planner.pt. Returns the figures (dict) the CLI reports; on_stage(name, total) may
     return a per-scenario progress callback for the sampling stages."""
     out_dir = pathlib.Path(out_dir)
@@ -329,20 +362,24 @@ def pretrain_from_scenarios(train_set: types.ScenarioSet, val_set: types.Scenari
         planner_cfg = dataclasses.replace(planner_cfg, num_anchors=library.size)
     feature_cfg = planner_cfg.features
 
-    def sample(name: str, scenario_set: types.ScenarioSet) -> samples_lib.SampleSet | None:
+    perturb_cfg = preset_perturb_config(preset) if perturb_cfg is None else perturb_cfg
+    figures["perturb"] = dataclasses.asdict(perturb_cfg)
+
+    def sample(name: str, scenario_set: types.ScenarioSet,
+               perturb: perturb_lib.PerturbConfig = perturb_lib.PerturbConfig()) -> samples_lib.SampleSet | None:
         if not len(scenario_set):
             return None
         t = time.perf_counter()
         cb = on_stage(name, len(scenario_set)) if on_stage else None
         out = samples_lib.expert_samples(scenario_set, library, feature_cfg, target_cfg, stride_steps, workers,
-                                         on_batch=cb)
+                                         on_batch=cb, perturb_cfg=perturb)
         secs = time.perf_counter() - t
         figures[name] = {"scenarios": len(scenario_set), "samples": out.size, "seconds": secs,
                          "samples_per_s": out.size / max(secs, 1e-9),
                          "with_positive": int(out.has_positive.sum())}
         return out
 
-    train_samples = sample("train_samples", train_set)
+    train_samples = sample("train_samples", train_set, perturb_cfg)
     val_samples = sample("val_samples", val_set)
     result = pretrain(train_samples, val_samples, library, planner_cfg, train_cfg, out_dir, on_progress)
     figures["train"] = {k: v for k, v in result.to_dict().items() if k != "step_loss"}

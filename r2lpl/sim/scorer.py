@@ -183,14 +183,25 @@ def rollout_candidates(ego_state: np.ndarray, anchors_map_frame: np.ndarray, anc
         grid = _interpolate_plan(state[:, :3], anchors, times, dt * np.arange(num_steps + 1))  # (C, K + 1, 3)
         out = controller_lib.track_fixed_plans(state, grid, dt)
     elif controller == "lqr":
-        out = np.zeros((num_cand, num_steps, controller_lib.NUM_STATES))
-        for k in range(num_steps):
-            state = controller_lib.track(state, anchors, times - k * dt, dt)
-            out[:, k] = state
+        out = track_plans(state, anchors, times, num_steps, dt)
     else:
         raise ValueError(f"controller {controller!r}: choose 'lqr', 'lqr-batch' or 'none'")
     si = controller_lib.StateIndex
     return CandidateRollout(out[..., si.X:si.HEADING + 1], out[..., si.VELOCITY], out[..., si.ACCELERATION])
+
+
+def track_plans(states: np.ndarray, plans: np.ndarray, plan_times_s: np.ndarray, num_steps: int, dt: float
+                ) -> np.ndarray:
+    """(R, num_steps, 7) states of the devkit's two-stage controller tracking R fixed plans
+    (R, H, 3) at plan_times_s (H,) from now, one row each from states (R, 7), refitting the rest
+    of each plan at every step. The one loop behind `rollout_candidates` ("lqr") and the
+    many-states `model.targets.rollout_many`."""
+    out = np.zeros((len(states), num_steps, controller_lib.NUM_STATES))
+    state = states
+    for k in range(num_steps):
+        state = controller_lib.track(state, plans, plan_times_s - k * dt, dt)
+        out[:, k] = state
+    return out
 
 
 def _interpolate_plan(now: np.ndarray, anchors: np.ndarray, times: np.ndarray, query: np.ndarray) -> np.ndarray:

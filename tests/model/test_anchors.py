@@ -126,4 +126,7 @@ def test_blocked_assignment_equals_one_block(monkeypatch) -> None:
     futures, _ = clustered_futures()
     whole = anchors.build_anchor_library(futures, k=8, seed=1)
     monkeypatch.setattr(anchors, "_DIST_BLOCK", 37)  # 4 rows per block
-    assert np.array_equal(anchors.build_anchor_library(futures, k=8, seed=1).poses, whole.poses)
+    # other block shapes may round the distances differently on some CPUs; the assignments, and
+    # so the centres, are the same
+    np.testing.assert_allclose(anchors.build_anchor_library(futures, k=8, seed=1).poses, whole.poses,
+                               rtol=1e-12, atol=1e-12)

@@ -152,8 +152,11 @@ def test_batched_build_equals_per_scenario_builds() -> None:
             scenes.straight_scenario("s2", map_id="rich", num_steps=26)]
     whole = features.build_features(first_observation(scen, data, road_maps), CFG)
     parts = [features.build_features(first_observation([s], data, road_maps), CFG) for s in scen]
-    assert_same(whole, features.SceneFeatures.concat(parts))
-    assert_same(whole.take(np.array([1])), parts[1])
+    # other batch shapes: numpy's vectorised loops may round other array lengths differently on
+    # some CPUs, and a float64 difference of one bit can move a float32 feature by one step
+    # (6e-8 relative: 4e-6 m at 60 m), so floats agree within 1e-5 absolute; the rest exactly
+    assert_same(whole, features.SceneFeatures.concat(parts), atol=1e-5)
+    assert_same(whole.take(np.array([1])), parts[1], atol=1e-5)
 
 
 def test_storage_round_trip_and_torch(obs) -> None:

@@ -83,19 +83,34 @@ def test_targets_follow_the_expert_future(sample_set) -> None:
 
 
 def test_workers_do_not_change_the_samples(scene_set, cfgs, sample_set) -> None:
+    # The same batches in worker processes: the same computation on the same shapes, bit for bit.
+    by_one = samples.expert_samples(scene_set, straight_library(), *cfgs, stride_steps=STRIDE, batch_size=1)
     other = samples.expert_samples(scene_set, straight_library(), *cfgs, stride_steps=STRIDE, workers=2,
                                    batch_size=1)
-    _assert_same(other, sample_set)
+    _assert_same(other, by_one)
 
 
-def _assert_same(a: samples.SampleSet, b: samples.SampleSet) -> None:
+def test_batch_size_does_not_change_the_samples_beyond_rounding(scene_set, cfgs, sample_set) -> None:
+    # Scenes simulated one at a time instead of together: numpy's vectorised loops may round
+    # other array lengths differently on some CPUs, so floats agree within a float32 step.
+    by_one = samples.expert_samples(scene_set, straight_library(), *cfgs, stride_steps=STRIDE, batch_size=1)
+    _assert_same(by_one, sample_set, rtol=1e-6, atol=1e-6)
+
+
+def _assert_same(a: samples.SampleSet, b: samples.SampleSet, rtol: float = 0.0, atol: float = 0.0) -> None:
+    """Fields equal: integers, strings and masks exactly, floats within rtol / atol (0: bit for bit)."""
+    def same(x, y, name):
+        if np.asarray(x).dtype.kind == "f" and (rtol or atol):
+            np.testing.assert_allclose(x, y, rtol=rtol, atol=atol, err_msg=name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=name)
     assert a.library_id == b.library_id
     for f in dataclasses.fields(samples.SampleSet):
         if f.name == "features":
             for name, value in a.features.to_numpy_dict().items():
-                np.testing.assert_array_equal(value, getattr(b.features, name), err_msg=name)
+                same(value, getattr(b.features, name), name)
         elif f.name != "library_id":
-            np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name), err_msg=f.name)
+            same(getattr(a, f.name), getattr(b, f.name), f.name)
 
 
 def test_save_load_round_trip(tmp_path, sample_set) -> None:

@@ -66,9 +66,15 @@ def test_rollout_many_equals_one_rollout_per_state(scene, library) -> None:
     many = targets.rollout_many(states, poses, T, 40, 0.1)
     for i in range(2):
         one = scorer.rollout_candidates(states[i], poses[i], T, 40, 0.1)
-        np.testing.assert_array_equal(many.poses[i], one.poses)
-        np.testing.assert_array_equal(many.speed[i], one.speed)
-        np.testing.assert_array_equal(many.accel[i], one.accel)
+        # A batch of one is the same computation on the same shapes: equal to the last bit.
+        alone = targets.rollout_many(states[i:i + 1], poses[i:i + 1], T, 40, 0.1)
+        for field in ("poses", "speed", "accel"):
+            np.testing.assert_array_equal(getattr(alone, field)[0], getattr(one, field), err_msg=field)
+            # Two states stack 10 rows instead of 5: numpy's vectorised loops may round the
+            # longer arrays differently on some CPUs (4.4e-16 measured on an AVX2-only AMD
+            # EPYC), so the batch agrees within 1e-12, not bit for bit.
+            np.testing.assert_allclose(getattr(many, field)[i], getattr(one, field), rtol=1e-12, atol=1e-12,
+                                       err_msg=field)
 
 
 def test_nearest_anchors_orders_by_mean_position_distance(library) -> None:
