@@ -3,8 +3,9 @@
 A planner sees one `Observation` for a batch of B scenarios in lockstep (never the future,
 except the logged ego future for privileged planners) and returns a `PlannedTrajectory` of
 rear-axle poses. Built-ins:
-- ``log-replay`` (privileged): the logged ego future, box centres moved to the rear axle, carried
-  on at the last logged velocity where the log ends;
+- ``log-replay`` (privileged): the logged ego pose now and its logged future, box centres moved to
+  the rear axle, carried on at the last logged velocity where the log ends (the devkit's
+  LogFuturePlanner: the logged current state, then the logged future);
 - ``constant-velocity``: the current speed along the current heading;
 - ``idm``: the devkit's IDMPlanner — the route centreline from the ego's projected position with
   an IDM speed profile behind the nearest object on the route corridor, stopping for red
@@ -98,15 +99,27 @@ def _center_to_rear(x, y, heading) -> np.ndarray:
 
 
 class LogReplayPlanner:
-    """Follows the logged ego future (privileged); where the log ends it carries on from the last
-    valid pose at that pose's logged velocity (holding the pose would make a tracker that looks
-    ahead, as the LQR does at 1 s, brake during the log's last second)."""
+    """Follows the logged ego (privileged): its logged pose now (t = 0), then its logged future;
+    where the log ends it carries on from the last valid pose at that pose's logged velocity
+    (holding the pose would make a tracker that looks ahead, as the LQR does at 1 s, brake during
+    the log's last second).
+
+    The pose now is the devkit's LogFuturePlanner (the logged current state first): the tracker
+    measures the lateral and heading error against the plan's pose at t = 0, so a plan that
+    started at +dt would get the simulated ego's own pose there (`controller._reference_from_now`),
+    zero error, and nothing would pull a drifting ego back to its log. ``logged_pose_now=False``
+    is that older plan, kept for the synthetic generator's check of its expert (so the splits
+    stay byte-identical; `synthetic.world.make_scenarios`).
+    """
 
     name = "log-replay"
     privileged = True
 
-    def __init__(self, horizon_s: float = PLAN_HORIZON_S, step_s: float = PLAN_STEP_S):
-        self.times_s = plan_times(horizon_s, step_s)
+    def __init__(self, horizon_s: float = PLAN_HORIZON_S, step_s: float = PLAN_STEP_S,
+                 logged_pose_now: bool = True):
+        self.logged_pose_now = logged_pose_now
+        future_s = plan_times(horizon_s, step_s)
+        self.times_s = np.r_[0.0, future_s] if logged_pose_now else future_s  # (H,) [s] from now
 
     def reset(self, batch_info: Any = None) -> None:
         self._rear = None

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import types as pytypes
+
 import numpy as np
 import pytest
 
@@ -71,7 +74,7 @@ def test_constant_velocity_extrapolates_speed_along_heading_exactly(road) -> Non
     np.testing.assert_allclose(plan.poses[..., 2], np.broadcast_to(state[:, 2:3], (5, 80)))
 
 
-def test_log_replay_returns_the_logged_rear_axle_poses_and_carries_on_where_it_ends(road) -> None:
+def test_log_replay_starts_at_the_logged_pose_now_and_carries_on_where_the_log_ends(road) -> None:
     f = 51  # now + 5 s: shorter than the 8 s plan
     fut = types.Trajectory.zeros((2, 1, f))
     t = np.arange(f) * 0.1
@@ -83,19 +86,57 @@ def test_log_replay_returns_the_logged_rear_axle_poses_and_carries_on_where_it_e
     fut.valid[1, 0, 30:] = False  # the second log ends after 2.9 s
     planner = planners.make_planner("log-replay")
     assert planner.privileged
-    plan = planner.plan(observation(road, np.zeros((2, 7)), expert=fut))
+    plan = planner.plan(observation(road, np.zeros((2, 7)), expert=fut))  # the ego far from its log
+    np.testing.assert_allclose(plan.times_s, np.arange(81) * 0.1)  # now, then 8 s at 0.1 s
     rear_x = fut.x[:, 0] - REAR * np.cos(fut.heading[:, 0])
     rear_y = fut.y[:, 0] - REAR * np.sin(fut.heading[:, 0])
-    np.testing.assert_allclose(plan.poses[0, :50, 0], rear_x[0, 1:])
-    np.testing.assert_allclose(plan.poses[0, :50, 1], rear_y[0, 1:])
-    np.testing.assert_allclose(plan.poses[1, :29, 0], rear_x[1, 1:30])
+    # t = 0 is the logged pose now (the devkit's LogFuturePlanner), not the simulated ego's
+    np.testing.assert_allclose(plan.poses[:, 0], np.stack([rear_x[:, 0], rear_y[:, 0], fut.heading[:, 0, 0]], -1))
+    np.testing.assert_allclose(plan.poses[0, :51, 0], rear_x[0])
+    np.testing.assert_allclose(plan.poses[0, :51, 1], rear_y[0])
+    np.testing.assert_allclose(plan.poses[1, :30, 0], rear_x[1, :30])
     # past the end: the last valid pose moved on at its velocity, heading held
     later = np.arange(1, 31) * 0.1
-    np.testing.assert_allclose(plan.poses[0, 50:, 0], rear_x[0, 50] + 8.0 * later)
-    np.testing.assert_allclose(plan.poses[0, 50:, 2], fut.heading[0, 0, 50])
-    np.testing.assert_allclose(plan.poses[1, 29:, 1], rear_y[1, 29] + 0.5 * np.arange(1, 52) * 0.1)
+    np.testing.assert_allclose(plan.poses[0, 51:, 0], rear_x[0, 50] + 8.0 * later)
+    np.testing.assert_allclose(plan.poses[0, 51:, 2], fut.heading[0, 0, 50])
+    np.testing.assert_allclose(plan.poses[1, 30:, 1], rear_y[1, 29] + 0.5 * np.arange(1, 52) * 0.1)
     with pytest.raises(ValueError, match="expert_future"):
         planner.plan(observation(road, np.zeros((2, 7))))
+
+
+def test_log_replay_without_the_pose_now_is_the_generators_older_plan(road) -> None:
+    fut = types.Trajectory.zeros((1, 1, 81))
+    fut.x[:, 0] = 10.0 + 8.0 * np.arange(81) * 0.1
+    fut.vx[:] = 8.0
+    fut.valid[:] = True
+    plan = planners.LogReplayPlanner(logged_pose_now=False).plan(observation(road, np.zeros((1, 7)), expert=fut))
+    np.testing.assert_allclose(plan.times_s, np.arange(1, 81) * 0.1)
+    np.testing.assert_allclose(plan.poses[0, :, 0], fut.x[0, 0, 1:] - REAR)
+
+
+def _displaced_replay(road, planner, lateral_m: float, steps: int) -> np.ndarray:
+    """(steps + 1,) lateral offsets [m] of an LQR-tracked ego that starts lateral_m beside a
+    straight 10 m/s log, replaying it through the runner's path (reset with the batch's log)."""
+    log = types.Trajectory.zeros((1, 1, 151))
+    log.x[:] = 10.0 * np.arange(151) * 0.1
+    log.vx[:], log.valid[:] = 10.0, True
+    planner.reset(pytypes.SimpleNamespace(log=log, dt=0.1))
+    state = np.array([[log.x[0, 0, 0] - REAR, lateral_m, 0.0, 10.0, 0.0, 0.0, 0.0]])
+    offsets = [lateral_m]
+    for k in range(steps):
+        obs = dataclasses.replace(observation(road, state, expert=log.map(lambda a: a[:, :, k:])), step=k)
+        plan = planner.plan(obs)
+        state = controller.track(state, plan.poses, plan.times_s, 0.1)
+        offsets.append(state[0, 1])
+    return np.array(offsets)
+
+
+def test_log_replay_pulls_an_ego_displaced_sideways_back_to_its_log(road) -> None:
+    offsets = _displaced_replay(road, planners.make_planner("log-replay"), 1.0, 60)
+    assert np.abs(offsets[-10:]).max() < 0.2  # within 0.2 m after 5 s
+    # the plan that started at +0.1 s showed the tracker its own pose now: zero error, no pull
+    older = _displaced_replay(road, planners.LogReplayPlanner(logged_pose_now=False), 1.0, 60)
+    assert np.abs(older[-10:]).min() > 0.8
 
 
 def test_idm_planner_follows_the_route_centreline_towards_the_speed_limit(road) -> None:

@@ -14,7 +14,7 @@ array code over the batch):
               so no log ignores the ego (`traffic.simulate` second pass);
 5. check    — the scenario (current step 20: the first 2 s of the drive are history) must
               show its type, computed from the tracks (`situations.check`), and the expert's
-              log, replayed by the LQR controller as benchmarks do, must drive without an
+              log, replayed by the LQR controller (`CHECK_REPLAY`), must drive without an
               at-fault collision, off the road, against traffic or without progress.
 A failed check draws again with the request's next seed (counted: ``rejected`` for the
 situation, ``discarded`` for the expert); no scenario is ever emitted unchecked.
@@ -23,11 +23,13 @@ situation, ``discarded`` for the expert); no scenario is ever emitted unchecked.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable
 
 import numpy as np
 
 from r2lpl.sim import maps as maps_lib
+from r2lpl.sim import planners as planners_lib
 from r2lpl.sim import runner, types
 from r2lpl.sim.synthetic import expert, layouts, scenario_types, situations
 from r2lpl.sim.synthetic import traffic as traffic_lib
@@ -37,6 +39,13 @@ EXPERT_PLANNER = expert.EXPERT_PLANNER
 BENCHMARK_PLANNER = "pdm"
 MAX_ATTEMPTS = 60
 SPECULATIVE_DRAWS = 4  # at most this many draws at once for a request that failed before
+# Step 5's replay of the expert's log: log replay as it was when the splits were made, its plan
+# starting at +0.1 s so that the tracker's reference now is the simulated ego's own pose. The
+# benchmark's ``log-replay`` now starts at the logged pose (the devkit's LogFuturePlanner), which
+# tracks the log more closely; checking with it would keep some draws this check discards and
+# change every split. `expert_score_nr` in the metadata is this replay's score.
+CHECK_REPLAY: Callable[[], planners_lib.Planner] = functools.partial(planners_lib.LogReplayPlanner,
+                                                                     logged_pose_now=False)
 KEEP_RADIUS_M = 100.0  # [m] objects never this close to the ego are left out of the scenario
 LIGHT_RADIUS_M = 150.0  # [m] lights of junctions this close to the ego's drive are written
 GENERATOR = "r2lpl.synthetic/1"
@@ -177,7 +186,7 @@ def make_scenarios(plans: list[scenario_types.Plan], requests: list[Request], se
         verdicts[i] = ("ok", "") if ok else ("rejected", why)
     check = [i for i, v in enumerate(verdicts) if v[0] == "ok"]
     if check:
-        res = simulate_planner([finals[i] for i in check], [plans[i].entry.road for i in check], "log-replay")
+        res = simulate_planner([finals[i] for i in check], [plans[i].entry.road for i in check], CHECK_REPLAY)
         for k, i in enumerate(check):
             values = {n: float(res.metrics.values[n][k]) for n in ("no_ego_at_fault_collisions",
                       "drivable_area_compliance", "driving_direction_compliance", "ego_is_making_progress")}
@@ -188,11 +197,14 @@ def make_scenarios(plans: list[scenario_types.Plan], requests: list[Request], se
     return finals, verdicts
 
 
-def simulate_planner(scenarios: list[types.Scenario], roads: list[maps_lib.RoadMap], planner: str,
+def simulate_planner(scenarios: list[types.Scenario], roads: list[maps_lib.RoadMap],
+                     planner: str | Callable[[], planners_lib.Planner],
                      agents: str = "log") -> runner.SimulationResult:
-    """Closed loop (LQR) of one planner over scenarios whose RoadMaps are given."""
+    """Closed loop (LQR) of one planner (a registered name, or a factory) over scenarios whose
+    RoadMaps are given."""
     road_maps = {r.map_id: r for r in roads}
-    return runner.simulate(runner.make_batch(scenarios, road_maps), expert.make_planner(planner),
+    built = expert.make_planner(planner) if isinstance(planner, str) else planner()
+    return runner.simulate(runner.make_batch(scenarios, road_maps), built,
                            runner.SimConfig(controller="lqr", agents=agents))
 
 
