@@ -145,7 +145,7 @@ def generate(
     console.print(f"wrote {report.total} scenarios on {len(scenario_set.maps)} maps to {out}")
 
 
-def _import(kind: str, sources: list[pathlib.Path], out: pathlib.Path) -> None:
+def _import(kind: str, sources: list[pathlib.Path], out: pathlib.Path, **options) -> None:
     from r2lpl.sim import format as fmt
     from r2lpl.sim import importers
 
@@ -153,7 +153,7 @@ def _import(kind: str, sources: list[pathlib.Path], out: pathlib.Path) -> None:
         if not src.exists():
             _fail(f"{src}: no such file or folder")
     fn = importers.import_av2 if kind == "av2" else importers.import_scenarionet
-    scenario_set, rejected = fn(sources)
+    scenario_set, rejected = fn(sources, **options)
     for reason in rejected:
         console.print(f"[yellow]rejected:[/yellow] {reason}")
     if not scenario_set.scenarios:
@@ -175,9 +175,12 @@ def import_av2(
 def import_scenarionet(
     sources: Annotated[list[pathlib.Path], typer.Argument(help="Pickled scenario files, or folders of them.")],
     out: Annotated[pathlib.Path, typer.Option(help="Output scenario set folder.")],
+    ego_smoothing_s: Annotated[Optional[float], typer.Option(
+        min=0.0, help="[s] Savitzky-Golay window of the ego's poses; 0 keeps the source's raw poses. "
+                      "Default: the dataset's (nuScenes 3 s; others raw).")] = None,
 ) -> None:
     """ScenarioNet unified descriptions (nuScenes, Waymo, nuPlan conversions)."""
-    _import("scenarionet", sources, out)
+    _import("scenarionet", sources, out, ego_smoothing_s=ego_smoothing_s)
 
 
 @app.command()

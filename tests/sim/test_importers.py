@@ -386,3 +386,63 @@ def test_interpolate_to_grid_leaves_long_gaps_invalid():
     values, valid = common.interpolate_to_grid(t_src, t_src[:, None] * 2.0, np.arange(11) * 0.1)
     assert valid.tolist() == [True] * 3 + [False] * 6 + [True] * 2
     np.testing.assert_allclose(values[valid, 0], 2.0 * np.arange(11)[valid] * 0.1)
+
+
+# ------------------------------------------------------------------ ego-pose smoothing
+def _second_difference_accel(x: np.ndarray, y: np.ndarray, dt: float = 0.1) -> np.ndarray:
+    """(T-2,) finite-difference acceleration magnitudes [m/s^2] of a (T,) track."""
+    return np.hypot(np.diff(x, 2), np.diff(y, 2)) / dt**2
+
+
+def test_smooth_poses_removes_along_track_jitter_and_keeps_the_drive():
+    t = np.arange(200) * 0.1  # 20 s: 5 m/s accelerating at 1 m/s^2 on a 100 m radius arc
+    arc = 5.0 * t + 0.5 * t**2
+    true_x, true_y, true_h = 100.0 * np.sin(arc / 100.0), 100.0 * (1 - np.cos(arc / 100.0)), arc / 100.0
+    jitter = np.random.default_rng(0).normal(0.0, 0.04, len(t))  # 4 cm along the track, as nuScenes
+    x, y = true_x + jitter * np.cos(true_h), true_y + jitter * np.sin(true_h)
+    assert _second_difference_accel(x, y).max() > 15.0  # what comfort would see raw
+    sx, sy, sh = common.smooth_poses(x, y, true_h, np.ones(len(t), bool), window_s=3.0)
+    # 1 m/s^2 along the arc plus v^2 / R across it, up to 6.25 m/s^2 at 25 m/s
+    expect = np.hypot(1.0, (5.0 + t[1:-1]) ** 2 / 100.0)
+    assert np.abs(_second_difference_accel(sx, sy) - expect).max() < 1.0
+    err = np.hypot(sx - true_x, sy - true_y)
+    assert err.max() < 0.04 and np.sqrt(np.mean(err**2)) < 0.015  # the jitter: 4 cm standard deviation
+    np.testing.assert_allclose(sh, true_h, atol=1e-9)  # a quadratic heading is fitted exactly
+
+
+def test_smooth_poses_fits_each_valid_run_alone_and_zero_window_returns_the_inputs():
+    x = np.r_[np.zeros(40), np.full(40, 100.0)]  # two runs 100 m apart, split by an invalid step
+    valid = np.ones(80, bool)
+    valid[40] = False
+    sx, _, _ = common.smooth_poses(x, np.zeros(80), np.zeros(80), valid, window_s=3.0)
+    np.testing.assert_allclose(sx[valid], x[valid], atol=1e-9)  # no run leaks into the other
+    raw = (x, np.zeros(80), np.zeros(80))
+    assert all(a is b for a, b in zip(common.smooth_poses(*raw, valid, window_s=0.0), raw))
+
+
+def _jittery_ego_pickle(tmp_path) -> tuple[pathlib.Path, dict]:
+    data = fx.scenarionet_dict(num_steps=50)
+    pos = data["tracks"]["ego"]["state"]["position"]
+    pos[:, 0] += np.random.default_rng(1).normal(0.0, 0.04, len(pos))
+    return fx.write_pickle(tmp_path, data), data
+
+
+def test_scenarionet_ego_smoothing_zero_keeps_the_source_poses_byte_identical(tmp_path):
+    path, data = _jittery_ego_pickle(tmp_path)
+    state = data["tracks"]["ego"]["state"]
+    src_x, src_y = common.shift_forward(state["position"][:, 0], state["position"][:, 1], state["heading"],
+                                        scenarionet.EGO_REAR_AXLE_TO_CENTRE_M["nuscenes"])
+    raw, = scenarionet.import_scenarionet([path], ego_smoothing_s=0.0)[0].scenarios
+    assert raw.tracks.x[0].tobytes() == src_x.tobytes() and raw.tracks.y[0].tobytes() == src_y.tobytes()
+    assert raw.tracks.heading[0].tobytes() == np.asarray(state["heading"], np.float64).tobytes()
+    assert raw.metadata["ego_smoothing"].startswith("none")
+    smooth, = scenarionet.import_scenarionet([path])[0].scenarios  # nuScenes: smoothed by default
+    assert "Savitzky-Golay" in smooth.metadata["ego_smoothing"] and "3 s window" in smooth.metadata["ego_smoothing"]
+    assert _second_difference_accel(smooth.tracks.x[0], smooth.tracks.y[0]).max() < 0.2 * \
+        _second_difference_accel(raw.tracks.x[0], raw.tracks.y[0]).max()
+    np.testing.assert_array_equal(smooth.tracks.x[1], raw.tracks.x[1])  # other tracks as logged
+
+
+def test_scenarionet_ego_smoothing_refuses_a_negative_window(tmp_path):
+    with pytest.raises(ValueError, match="ego_smoothing_s must be a window in seconds >= 0"):
+        scenarionet.import_scenarionet([tmp_path], ego_smoothing_s=-1.0)

@@ -3,8 +3,8 @@
 Errors a user causes with a bad source are ``SourceError`` (one line naming the file,
 the record and the field). The rest are pure geometry / time-series helpers: polyline
 resampling, lane-graph and neighbour inference, map matching of the logged ego drive to a
-route (a Viterbi pass over nearby lanes), resampling tracks to the 10 Hz grid and
-finite-difference velocities. Units: metres, seconds, radians.
+route (a Viterbi pass over nearby lanes), resampling tracks to the 10 Hz grid,
+finite-difference velocities and the Savitzky-Golay fit of a noisy ego track. Units: metres, seconds, radians.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ DEFAULT_LANE_WIDTH_M = 3.5
 JUMP_SPEED_MPS = 3.0  # [m/s] one-step speed this far off its neighbours is a position glitch
 TAIL_GLITCH_STEPS = 10  # a glitch in the last second ends the scenario there
 EDGE_MISMATCH_MPS = 1.0  # [m/s] position-difference vs logged speed, tolerated at the log ends
+SMOOTHING_POLYORDER = 3  # the ego-pose Savitzky-Golay fit is cubic (keeps a steady jerk)
 ROUTE_SEARCH_RADIUS_M = 8.0  # lanes farther than this from every ego pose are not candidates
 
 
@@ -304,6 +305,31 @@ def velocity_from_positions(x: np.ndarray, y: np.ndarray, valid: np.ndarray,
     return vx, vy
 
 
+def smooth_poses(x: np.ndarray, y: np.ndarray, heading: np.ndarray, valid: np.ndarray, window_s: float,
+                 dt: float = DT_S, polyorder: int = SMOOTHING_POLYORDER) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Savitzky-Golay fit of a (T,) drive's x, y [m] and heading [rad] over a window_s [s] window,
+    per contiguous valid run (heading unwrapped first; not wrapped back).
+
+    For sources whose poses are annotated boxes with centimetres of jitter (nuScenes), whose
+    second differences then reach tens of m/s^2. ``window_s <= 0`` returns the inputs
+    themselves (the raw poses, untouched); a run shorter than the window is fitted over the
+    longest odd window it holds, and one of at most ``polyorder + 1`` steps is left raw.
+    """
+    if window_s <= 0.0:
+        return x, y, heading
+    x, y, heading = (np.array(a, dtype=np.float64) for a in (x, y, heading))
+    steps = int(round(window_s / dt)) + 1
+    steps += 1 - steps % 2  # an odd number of samples: window_s = 3 s -> 31 steps
+    for start, stop in valid_runs(valid):
+        w = min(steps, (stop - start) if (stop - start) % 2 else (stop - start) - 1)
+        if w <= polyorder + 1:
+            continue
+        for arr, unwrap in ((x, False), (y, False), (heading, True)):
+            seg = np.unwrap(arr[start:stop]) if unwrap else arr[start:stop]
+            arr[start:stop] = scipy.signal.savgol_filter(seg, w, polyorder)
+    return x, y, heading
+
+
 def valid_runs(valid: np.ndarray) -> list[tuple[int, int]]:
     """[start, stop) index pairs of the contiguous True runs of a (T,) mask."""
     edges = np.diff(np.concatenate([[0], valid.astype(np.int8), [0]]))
@@ -330,11 +356,13 @@ def shift_forward(x: np.ndarray, y: np.ndarray, heading: np.ndarray, offset_m: f
 def finish_scenario(path, *, scenario_id: str, map_data: types.MapData, source: str,
                     track_ids: list[str], categories: list[int], tracks: types.Trajectory,
                     metadata: dict, traffic_lights: dict[str, np.ndarray] | None = None,
-                    velocities_from_positions: bool = False) -> types.Scenario:
+                    velocities_from_positions: bool = False, ego_smoothing_s: float = 0.0) -> types.Scenario:
     """Trim to the longest span where the ego (row 0) is valid, without log ends where its
     positions contradict its logged velocities and before any ego position jump in the
-    last second; drop empty tracks, derive velocities if asked (else keep the source's),
-    pick ``current_step`` and the route, and build the Scenario."""
+    last second; drop empty tracks, smooth the ego's poses over ``ego_smoothing_s`` [s] if
+    positive (`smooth_poses`, after the jump checks, which need the raw steps), derive
+    velocities if asked (else keep the source's), pick ``current_step`` and the route, and
+    build the Scenario."""
     assert categories[0] == types.ObjectCategory.EGO
     if len(set(track_ids)) != len(track_ids):
         dup = sorted({t for t in track_ids if track_ids.count(t) > 1})[0]
@@ -368,6 +396,10 @@ def finish_scenario(path, *, scenario_id: str, map_data: types.MapData, source: 
     tracks = tracks.map(lambda a: a[:, start:stop])
     keep = np.flatnonzero(tracks.valid.any(axis=1) | (np.arange(len(track_ids)) == 0))
     tracks = tracks.map(lambda a: a[keep])
+    if ego_smoothing_s > 0.0:
+        ex, ey, eh = smooth_poses(tracks.x[0], tracks.y[0], tracks.heading[0], tracks.valid[0], ego_smoothing_s)
+        tracks = dataclasses.replace(tracks, x=tracks.x.copy(), y=tracks.y.copy(), heading=tracks.heading.copy())
+        tracks.x[0], tracks.y[0], tracks.heading[0] = ex, ey, eh
     if velocities_from_positions:
         vel = [velocity_from_positions(x, y, v) for x, y, v in zip(tracks.x, tracks.y, tracks.valid)]
         tracks = dataclasses.replace(tracks, vx=np.array([v[0] for v in vel]),

@@ -13,14 +13,17 @@ velocities are re-derived from positions (the source's are raw differences, 0 at
 lanes carry no connectivity, so successors/predecessors come from endpoint proximity and
 same-direction neighbours from lateral offsets; lane records have a polygon, lane
 connectors do not; the 100 km/h speed limit is the converter's placeholder (-> None); the
-``boundary_*`` road lines are the closed rings of the drivable surface. Data licence:
-CC BY-NC-SA 4.0 (nuScenes terms of use).
+``boundary_*`` road lines are the closed rings of the drivable surface; the ego's poses
+(annotated, with 4 cm along-track jitter) are smoothed by a cubic Savitzky-Golay fit over 3 s
+(`EGO_SMOOTHING_S`; ``ego_smoothing_s=0`` keeps them raw). Data licence: CC BY-NC-SA 4.0
+(nuScenes terms of use).
 """
 
 from __future__ import annotations
 
 import builtins
 import dataclasses
+import functools
 import importlib
 import pathlib
 import pickle
@@ -54,6 +57,11 @@ PLACEHOLDER_SPEED_LIMIT_KMH = {"nuscenes": 100.0}
 # nuScenes has no velocity annotations: the converter's are raw forward differences, 0 at
 # each track's last step; smoothed differences of the positions replace them.
 VELOCITY_FROM_POSITIONS = ("nuscenes",)
+# [s] Savitzky-Golay window of the ego's poses, per dataset. nuScenes' converted ego track
+# carries 3.6-4.5 cm along-track jitter (finite-difference accelerations of 26-50 m/s^2, which
+# fail comfort under the perfect controller); nuPlan's ego poses are smooth localisation output.
+# Datasets not named here keep their poses; ``ego_smoothing_s`` overrides (0: the raw poses).
+EGO_SMOOTHING_S = {"nuscenes": 3.0}
 LANE_WIDTH_RANGE_M = (2.5, 6.0)
 NOT_SCENARIOS = ("dataset_summary.pkl", "dataset_mapping.pkl")  # ScenarioNet index files
 
@@ -94,9 +102,16 @@ def restricted_load(path) -> object:
         raise common.SourceError(path, f"not a readable pickle ({type(exc).__name__}: {exc})") from None
 
 
-def import_scenarionet(sources: list[pathlib.Path]) -> tuple[types.ScenarioSet, list[str]]:
-    """Import ScenarioNet pickles (files or folders of them); returns (set, ["PATH: reason"])."""
-    return common.run_importer(sources, find_pickles, import_pickle, "ScenarioNet .pkl file")
+def import_scenarionet(sources: list[pathlib.Path], ego_smoothing_s: float | None = None
+                       ) -> tuple[types.ScenarioSet, list[str]]:
+    """Import ScenarioNet pickles (files or folders of them); returns (set, ["PATH: reason"]).
+
+    ego_smoothing_s [s]: the window of the ego-pose fit (`common.smooth_poses`); None: the
+    dataset's default (EGO_SMOOTHING_S), 0: the raw source poses."""
+    if ego_smoothing_s is not None and not (np.isfinite(ego_smoothing_s) and ego_smoothing_s >= 0.0):
+        raise ValueError(f"ego_smoothing_s must be a window in seconds >= 0 (0: raw poses), got {ego_smoothing_s}")
+    return common.run_importer(sources, find_pickles, functools.partial(import_pickle, ego_smoothing_s=ego_smoothing_s),
+                               "ScenarioNet .pkl file")
 
 
 def find_pickles(src: pathlib.Path) -> list[pathlib.Path]:
@@ -137,8 +152,9 @@ def _array(path, value, record: str, field: str, num_steps: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ scenario
-def import_pickle(path: pathlib.Path) -> tuple[types.Scenario, types.MapData]:
-    """One ScenarioNet pickle -> (Scenario, MapData); raises common.SourceError on bad input."""
+def import_pickle(path: pathlib.Path, ego_smoothing_s: float | None = None) -> tuple[types.Scenario, types.MapData]:
+    """One ScenarioNet pickle -> (Scenario, MapData); raises common.SourceError on bad input.
+    ego_smoothing_s: as `import_scenarionet`."""
     data = restricted_load(path)
     if not isinstance(data, dict):
         raise common.SourceError(path, f"top level is {type(data).__name__}, expected a dict")
@@ -174,6 +190,8 @@ def import_pickle(path: pathlib.Path) -> tuple[types.Scenario, types.MapData]:
     offset = EGO_REAR_AXLE_TO_CENTRE_M.get(dataset, 0.0)
     ego["x"], ego["y"] = common.shift_forward(ego["x"], ego["y"], ego["heading"], offset)
 
+    smoothing_s = EGO_SMOOTHING_S.get(dataset, 0.0) if ego_smoothing_s is None else float(ego_smoothing_s)
+
     map_id = f"{common.sanitize_id(dataset)}-{common.sanitize_id(scene)}"
     map_data, map_notes = read_map(path, features, map_id, dataset)
     states = {} if data.get("dynamic_map_states") is None else data["dynamic_map_states"]
@@ -193,6 +211,9 @@ def import_pickle(path: pathlib.Path) -> tuple[types.Scenario, types.MapData]:
         "velocities": ("smoothed finite differences (Savitzky-Golay)" if dataset in VELOCITY_FROM_POSITIONS
                        else "source"),
         "ego_box": f"source ego position moved {offset} m forward (rear axle -> box centre)",
+        "ego_smoothing": (f"Savitzky-Golay fit (order {common.SMOOTHING_POLYORDER}, {smoothing_s:g} s window) of "
+                          "the ego's x, y and heading per valid run; import with --ego-smoothing-s 0 for "
+                          "the raw poses" if smoothing_s > 0 else "none: the source's poses"),
         "traffic_lights": "from dynamic_map_states" if lights else "none in the source",
         "notes": notes + map_notes,
     }
@@ -200,7 +221,7 @@ def import_pickle(path: pathlib.Path) -> tuple[types.Scenario, types.MapData]:
         path, scenario_id=map_id, map_data=map_data, source=common.sanitize_id(dataset),
         track_ids=[common.sanitize_id(t) for t in order], categories=cats,
         tracks=common.stack_tracks(rows), metadata=metadata, traffic_lights=lights,
-        velocities_from_positions=dataset in VELOCITY_FROM_POSITIONS)
+        velocities_from_positions=dataset in VELOCITY_FROM_POSITIONS, ego_smoothing_s=smoothing_s)
     return scenario, map_data
 
 
