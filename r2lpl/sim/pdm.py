@@ -31,7 +31,13 @@ Differences from tuplan_garage, each on purpose:
   (`with_pose_now`): our LQR tracker (the devkit's law) takes its reference now from the plan
   and otherwise from the ego's own pose, so a plan that starts beside the ego is never steered
   back to, and its light lateral weight cuts tight junction turns. Without it ``pdm`` left the
-  road in 20 of 20 synth-random right turns (score 0.0); with it, 90.3.
+  road in 20 of 20 synth-random right turns (score 0.0); with it, 90.3. PDM's own first pose is
+  the path's pose at the ego's projected rear axle (the ego's true lateral offset); ours is
+  extrapolated back from the first two poses and boosted (`planners.lateral_gain_boost`: up to
+  3x the offset below 4 m/s). Kept: ``pdm`` ranks synth-hard's candidates and the expert drives
+  with it, so changing it would change every split;
+- the proposals are simulated from a reference that starts at the ego's own pose (zero lateral
+  error over the scored 4 s); tuplan_garage's BatchLQRTracker starts them at the projection.
 """
 
 from __future__ import annotations

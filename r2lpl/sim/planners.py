@@ -23,9 +23,13 @@ Differences of ``idm`` from the devkit (abstract_idm_planner.py, idm_planner.yam
 - the rollout steps semi-implicitly (s += v' dt: the devkit's Euler moves the first pose by the
   current speed, so an ego placed on its plan, as the perfect controller does, would never
   change speed);
-- the plan starts with a pose now on the route (`with_pose_now`, as ``pdm``'s): the devkit's starts
-  at the ego's own state, which our tracker reads as zero lateral error, and an ego beside its
-  route is then never steered back (idm scored 0 on every synth-random junction turn).
+- the plan starts with a pose now on the route (`with_pose_now`, as ``pdm``'s), but not exactly the
+  devkit's: the devkit's first pose is the route's pose at the ego's projected progress (so its
+  tracker sees the ego's true lateral offset); ours is extrapolated back from the first two
+  planned poses (a few centimetres from that pose: a dt^2 along, (v dt)^2 / R across) and then
+  moved away from the ego by `lateral_gain_boost` x the offset, so the tracker sees up to 3x the
+  offset below 4 m/s and 1x from 7 m/s. Without any pose now (the ego's own pose as the reference now: zero lateral error)
+  idm scored 0 on every synth-random junction turn.
 """
 
 from __future__ import annotations
@@ -171,6 +175,9 @@ class LogReplayPlanner:
 def with_pose_now(plan: PlannedTrajectory, ego_state: np.ndarray) -> PlannedTrajectory:
     """The plan with a pose at t = 0 on its path (extrapolated back from its first two poses),
     moved away from the ego by `lateral_gain_boost` x the ego's offset from it.
+
+    Not the devkit's pose now: its IDM planner and PDM-Closed start their plans at the path's pose
+    at the ego's projected progress and show the tracker the ego's true offset; the boost is ours.
 
     The tracker takes its reference now from a plan's pose at t = 0 and otherwise from the
     ego's own pose, which zeroes the lateral error: a plan that starts beside the ego (as PDM's,
