@@ -111,6 +111,25 @@ def test_real_metadata_keeps_source_paths_ids_and_licence(real_set):
         json.dumps(s.metadata)
 
 
+@pytest.mark.parametrize("source", ["av2", "nuscenes"])
+def test_real_log_replay_with_the_lqr_tracker_stays_on_the_log_and_scores_85(source, request):
+    """Issue 15: the expert's logs replayed through the devkit's LQR (NR) score >= 85 per source:
+    the plan starts at the logged pose now, so a drifting ego is pulled back to its log."""
+    from r2lpl.sim import maps, planners, runner
+
+    scenario_set = request.getfixturevalue(f"{source}_set")[0]
+    road_maps = {k: maps.RoadMap(v) for k, v in scenario_set.maps.items()}
+    batch = runner.make_batch(scenario_set.scenarios, road_maps)
+    res = runner.simulate(batch, planners.make_planner("log-replay"), runner.SimConfig(controller="lqr", agents="log"))
+    assert res.metrics.score.mean() >= 0.85, res.metrics.score
+    for name in ("no_ego_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance"):
+        assert res.metrics.values[name].min() == 1.0, name
+    m = res.simulated
+    lateral = (-(res.ego.x - batch.log.x) * np.sin(batch.log.heading)
+               + (res.ego.y - batch.log.y) * np.cos(batch.log.heading))[:, 0][m]
+    assert np.abs(lateral).max() < 2.0  # before the fix: 8.1 m (AV2 7fab2350), 1.0 m (nuScenes 0655)
+
+
 def test_av2_map_has_connectors_areas_and_only_same_direction_neighbours(av2_set):
     for m in av2_set[0].maps.values():
         kinds = {a.kind for a in m.areas}
