@@ -14,7 +14,7 @@ lanes carry no connectivity, so successors/predecessors come from endpoint proxi
 same-direction neighbours from lateral offsets; lane records have a polygon, lane
 connectors do not; the 100 km/h speed limit is the converter's placeholder (-> None); the
 ``boundary_*`` road lines are the closed rings of the drivable surface; the ego's poses
-(annotated, with 4 cm along-track jitter) are smoothed by a cubic Savitzky-Golay fit over 3 s
+(with up to 4 cm along-track jitter) are smoothed by a cubic Savitzky-Golay fit over 3 s
 (`EGO_SMOOTHING_S`; ``ego_smoothing_s=0`` keeps them raw). Data licence: CC BY-NC-SA 4.0
 (nuScenes terms of use).
 """
@@ -58,8 +58,9 @@ PLACEHOLDER_SPEED_LIMIT_KMH = {"nuscenes": 100.0}
 # each track's last step; smoothed differences of the positions replace them.
 VELOCITY_FROM_POSITIONS = ("nuscenes",)
 # [s] Savitzky-Golay window of the ego's poses, per dataset. nuScenes' converted ego track
-# carries 3.6-4.5 cm along-track jitter (finite-difference accelerations of 26-50 m/s^2, which
-# fail comfort under the perfect controller); nuPlan's ego poses are smooth localisation output.
+# jitters along the track (residual from the 3 s fit: 1.2-3.9 cm std on the sample scenes;
+# second-difference accelerations up to 20 m/s^2, which fail comfort under the perfect
+# controller); nuPlan's ego poses are smooth localisation output.
 # Datasets not named here keep their poses; ``ego_smoothing_s`` overrides (0: the raw poses).
 EGO_SMOOTHING_S = {"nuscenes": 3.0}
 LANE_WIDTH_RANGE_M = (2.5, 6.0)
