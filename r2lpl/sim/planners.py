@@ -3,8 +3,9 @@
 A planner sees one `Observation` for a batch of B scenarios in lockstep (never the future,
 except the logged ego future for privileged planners) and returns a `PlannedTrajectory` of
 rear-axle poses. Built-ins:
-- ``log-replay`` (privileged): the logged ego future, box centres moved to the rear axle, carried
-  on at the last logged velocity where the log ends;
+- ``log-replay`` (privileged): the logged ego pose now and its logged future, box centres moved to
+  the rear axle, carried on at the last logged velocity where the log ends (the devkit's
+  LogFuturePlanner: the logged current state, then the logged future);
 - ``constant-velocity``: the current speed along the current heading;
 - ``idm``: the devkit's IDMPlanner — the route centreline from the ego's projected position with
   an IDM speed profile behind the nearest object on the route corridor, stopping for red
@@ -22,9 +23,13 @@ Differences of ``idm`` from the devkit (abstract_idm_planner.py, idm_planner.yam
 - the rollout steps semi-implicitly (s += v' dt: the devkit's Euler moves the first pose by the
   current speed, so an ego placed on its plan, as the perfect controller does, would never
   change speed);
-- the plan starts with a pose now on the route (`with_pose_now`, as ``pdm``'s): the devkit's starts
-  at the ego's own state, which our tracker reads as zero lateral error, and an ego beside its
-  route is then never steered back (idm scored 0 on every synth-random junction turn).
+- the plan starts with a pose now on the route (`with_pose_now`, as ``pdm``'s), but not exactly the
+  devkit's: the devkit's first pose is the route's pose at the ego's projected progress (so its
+  tracker sees the ego's true lateral offset); ours is extrapolated back from the first two
+  planned poses (a few centimetres from that pose: a dt^2 along, (v dt)^2 / R across) and then
+  moved away from the ego by `lateral_gain_boost` x the offset, so the tracker sees up to 3x the
+  offset below 4 m/s and 1x from 7 m/s. Without any pose now (the ego's own pose as the reference now: zero lateral error)
+  idm scored 0 on every synth-random junction turn.
 """
 
 from __future__ import annotations
@@ -98,15 +103,27 @@ def _center_to_rear(x, y, heading) -> np.ndarray:
 
 
 class LogReplayPlanner:
-    """Follows the logged ego future (privileged); where the log ends it carries on from the last
-    valid pose at that pose's logged velocity (holding the pose would make a tracker that looks
-    ahead, as the LQR does at 1 s, brake during the log's last second)."""
+    """Follows the logged ego (privileged): its logged pose now (t = 0), then its logged future;
+    where the log ends it carries on from the last valid pose at that pose's logged velocity
+    (holding the pose would make a tracker that looks ahead, as the LQR does at 1 s, brake during
+    the log's last second).
+
+    The pose now is the devkit's LogFuturePlanner (the logged current state first): the tracker
+    measures the lateral and heading error against the plan's pose at t = 0, so a plan that
+    started at +dt would get the simulated ego's own pose there (`controller._reference_from_now`),
+    zero error, and nothing would pull a drifting ego back to its log. ``logged_pose_now=False``
+    is that older plan, kept for the synthetic generator's check of its expert (so the splits
+    stay byte-identical; `synthetic.world.make_scenarios`).
+    """
 
     name = "log-replay"
     privileged = True
 
-    def __init__(self, horizon_s: float = PLAN_HORIZON_S, step_s: float = PLAN_STEP_S):
-        self.times_s = plan_times(horizon_s, step_s)
+    def __init__(self, horizon_s: float = PLAN_HORIZON_S, step_s: float = PLAN_STEP_S,
+                 logged_pose_now: bool = True):
+        self.logged_pose_now = logged_pose_now
+        future_s = plan_times(horizon_s, step_s)
+        self.times_s = np.r_[0.0, future_s] if logged_pose_now else future_s  # (H,) [s] from now
 
     def reset(self, batch_info: Any = None) -> None:
         self._rear = None
@@ -158,6 +175,9 @@ class LogReplayPlanner:
 def with_pose_now(plan: PlannedTrajectory, ego_state: np.ndarray) -> PlannedTrajectory:
     """The plan with a pose at t = 0 on its path (extrapolated back from its first two poses),
     moved away from the ego by `lateral_gain_boost` x the ego's offset from it.
+
+    Not the devkit's pose now: its IDM planner and PDM-Closed start their plans at the path's pose
+    at the ego's projected progress and show the tracker the ego's true offset; the boost is ours.
 
     The tracker takes its reference now from a plan's pose at t = 0 and otherwise from the
     ego's own pose, which zeroes the lateral error: a plan that starts beside the ego (as PDM's,
