@@ -84,12 +84,15 @@ PRESETS = {
     # sized for 64 scenes x 1024 anchors in <= 100 ms on one core: the per-query work on the
     # (B, K, D) activations (cross-attention over ~53 tokens, the MLP, two LayerNorms) dominates,
     # so width and token count are kept small (hidden 48 costs ~1.4x, 64 ~2x)
+    # The base recipe (issue 17, README "A base that reads the scene"): no ego history and state
+    # dropout 0.75 lifted the cpu base from 43.9 to 63.3 NR on synth-random (constant velocity 43.9).
     "cpu": PlannerConfig(
-        bias=False, features=features_lib.FeatureConfig(max_agents=16, max_lanes=32, points_per_lane=10, max_static=4)),
+        bias=False, ego_history=False, ego_state_dropout=0.75,
+        features=features_lib.FeatureConfig(max_agents=16, max_lanes=32, points_per_lane=10, max_static=4)),
     # the paper's code: hidden 256, depths 4 / 8, PyTorch's default feed-forward width 2048 (8 D)
     "paper": PlannerConfig(
         num_anchors=anchors_lib.PRESET_K["paper"], hidden=256, heads=8, encoder_depth=4, decoder_depth=8,
-        mlp_ratio=8, fourier_bands=6, query_chunk=16384,
+        mlp_ratio=8, fourier_bands=6, query_chunk=16384, ego_history=False, ego_state_dropout=0.75,
         features=features_lib.FeatureConfig(max_agents=32, max_lanes=64, points_per_lane=20, max_static=8)),
 }
 

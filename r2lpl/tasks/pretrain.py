@@ -114,15 +114,19 @@ def holdout_every(val_fraction: float) -> int:
     return max(2, int(round(1.0 / val_fraction))) if val_fraction > 0 else 10**9
 
 
-def expert_samples_of(scenario_set, library, cfg: "config_lib.PretrainConfig"):
+def expert_samples_of(scenario_set, library, cfg: "config_lib.PretrainConfig", perturbed: bool = False):
     """Expert-state samples of a ScenarioSet with the section's stride and target strategy and the
-    preset's features (what both the pretraining samples and expert-log SFT's are made with)."""
-    from r2lpl.model import samples, targets
+    preset's features (what both the pretraining samples and expert-log SFT's are made with);
+    ``perturbed``: with the preset's perturbed copies (model.train.PRESET_PERTURB), as the
+    pretraining's training samples are made."""
+    from r2lpl.model import perturb, samples, targets, train
 
     return samples.expert_samples(scenario_set, library, planner_config(cfg.preset, library).features,
                                   targets.TargetConfig(strategy=cfg.target_strategy),
                                   stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers,
-                                  on_batch=common.progress(len(scenario_set), "scenarios"))
+                                  on_batch=common.progress(len(scenario_set), "scenarios"),
+                                  perturb_cfg=train.preset_perturb_config(cfg.preset) if perturbed
+                                  else perturb.PerturbConfig())
 
 
 def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, anchors_ref: common.ArtifactRef,
@@ -138,7 +142,7 @@ def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, ancho
         for part_name, part_set in (("train", train_set), ("val", val_set)):
             if not len(part_set):  # a one-scenario set holds nothing out: no validation samples
                 continue
-            part = expert_samples_of(part_set, library, cfg)
+            part = expert_samples_of(part_set, library, cfg, perturbed=part_name == "train")
             rel = st.artifact_path(run, ROUND, "pretrain", "samples", shard=part_name, ext="npz")
             part.save(st.abspath(rel))  # atomic
             out.append(common.register(cat, run=run, round_=ROUND, stage="samples", shard=part_name, name="samples",

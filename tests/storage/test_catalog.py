@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import multiprocessing
 import shutil
+import contextlib
 import subprocess
 import sys
 import time
@@ -194,20 +195,26 @@ def test_two_readers_and_a_writer_in_separate_processes_see_no_lock_error(tmp_pa
     assert catalog_lib.Catalog(root).query("SELECT count(*) AS n FROM artifacts").column("n")[0].as_py() == n
 
 
-def test_a_lock_held_too_long_is_one_clear_error(tmp_path) -> None:
-    cat = catalog_lib.Catalog(tmp_path, lock_timeout_s=0.3)
-    cat.init()
+@contextlib.contextmanager
+def _lock_held(path):
+    """Another process holding the catalog file's lock (it attaches the file and waits)."""
     holder = subprocess.Popen([sys.executable, "-c", (
         "import duckdb, sys, time; c = duckdb.connect(); "
-        f"c.execute(\"ATTACH '{cat.path}' AS x\"); print('held', flush=True); time.sleep(30)")],
+        f"c.execute(\"ATTACH '{path}' AS x\"); print('held', flush=True); time.sleep(30)")],
         stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        with pytest.raises(catalog_lib.CatalogLockedError, match="locked by another process"):
-            cat.register_run("demo", {})
+        yield
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_a_lock_held_too_long_is_one_clear_error(tmp_path) -> None:
+    cat = catalog_lib.Catalog(tmp_path, lock_timeout_s=0.3)
+    cat.init()
+    with _lock_held(cat.path), pytest.raises(catalog_lib.CatalogLockedError, match="locked by another process"):
+        cat.register_run("demo", {})
     cat.register_run("demo", {})  # and works once the lock is gone
 
 
@@ -226,21 +233,13 @@ def test_table_names_ignore_literals_comments_and_cte_names() -> None:
 def test_a_catalog_name_in_a_literal_or_comment_does_not_attach_the_catalog(tmp_path) -> None:
     store, cat = store_lib.Store(tmp_path), catalog_lib.Catalog(tmp_path, lock_timeout_s=0.3)
     _put(store, cat, 1, 3)
-    holder = subprocess.Popen([sys.executable, "-c", (
-        "import duckdb, sys, time; c = duckdb.connect(); "
-        f"c.execute(\"ATTACH '{cat.path}' AS x\"); print('held', flush=True); time.sleep(30)")],
-        stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with _lock_held(cat.path):
         got = cat.query("/* from the artifacts table */ SELECT count(*) AS n FROM mined_frames "
                         "WHERE primary_reason <> 'runs' AND run = $run -- stage_runs", params={"run": "demo"})
         assert got.column("n").to_pylist() == [3]  # the view alone: the file's lock was never asked for
         # readers attach the snapshot the writer publishes, never the locked file, so naming a
         # catalog table works too while a writer holds it
         assert cat.query("SELECT count(*) AS n FROM artifacts").column("n").to_pylist() == [1]
-    finally:
-        holder.kill()
-        holder.wait()
 
 
 # ----------------------------------------------------------------------------- damaged files, readers, dead attempts
