@@ -85,7 +85,8 @@ PRESETS = {
     # (B, K, D) activations (cross-attention over ~53 tokens, the MLP, two LayerNorms) dominates,
     # so width and token count are kept small (hidden 48 costs ~1.4x, 64 ~2x)
     # The base recipe (issue 17, README "A base that reads the scene"): no ego history and state
-    # dropout 0.75 lifted the cpu base from 43.9 to 63.3 NR on synth-random (constant velocity 43.9).
+    # dropout 0.75 lifted the cpu base from 43.9 to 63.3 NR on synth-random (constant velocity
+    # 43.9); with the perturbed samples of model.train.PRESET_PERTURB, 64.1 (synth-hard 60.4).
     "cpu": PlannerConfig(
         bias=False, ego_history=False, ego_state_dropout=0.75,
         features=features_lib.FeatureConfig(max_agents=16, max_lanes=32, points_per_lane=10, max_static=4)),

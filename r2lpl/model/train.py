@@ -110,11 +110,14 @@ PRESET_OVERRIDES: dict[str, dict] = {
 }
 
 
-# Per preset, the state perturbation of the pretraining samples (model.perturb, issue 17).
+# Per preset, the state perturbation of the pretraining samples (model.perturb, issue 17): half
+# the expert states get a perturbed copy (PlanTF's p = 0.5). On the cpu base, with the planner
+# preset's recipe, it added +0.8 / +4.2 NR / R on synth-random and +3.5 / +9.4 on synth-hard
+# (README, "A base that reads the scene"). The tiny preset (tests, smoke runs) keeps none.
 PRESET_PERTURB: dict[str, perturb_lib.PerturbConfig] = {
     "tiny": perturb_lib.PerturbConfig(),
-    "cpu": perturb_lib.PerturbConfig(),
-    "paper": perturb_lib.PerturbConfig(),
+    "cpu": perturb_lib.PerturbConfig(fraction=0.5),
+    "paper": perturb_lib.PerturbConfig(fraction=0.5),
 }
 
 
