@@ -83,7 +83,7 @@ def main() -> None:
     target_cfg = targets_lib.TargetConfig(strategy=targets_lib.PRETRAIN_STRATEGY)
 
     t0 = time.perf_counter()
-    train_set, val_set = train_lib.split_holdout(format_lib.read_scenario_set(args.train))
+    train_set, val_set = train_lib.split_holdout(format_lib.read_scenario_set(args.train)[0])
     t_read = time.perf_counter() - t0
     lib_path = args.cache / f"anchors-{hashlib.sha256(str(args.train.resolve()).encode()).hexdigest()[:12]}-{args.preset}-{args.seed}.npz"
     t0 = time.perf_counter()
@@ -125,7 +125,7 @@ def main() -> None:
     policy.register()
     torch.set_num_threads(1)
     for path in args.eval:
-        scen = format_lib.read_scenario_set(path)
+        scen = format_lib.read_scenario_set(path)[0]
         for agents in ("log", "idm"):
             t0 = time.perf_counter()
             res = evaluation.evaluate_set(scen, f"checkpoint:{args.out / 'planner.pt'}",
