@@ -80,10 +80,8 @@ def perturb_states(ego_states: np.ndarray, offsets: np.ndarray) -> np.ndarray:
 def collides_now(ego_states: np.ndarray, agents_now: types.Trajectory) -> np.ndarray:
     """(S,) whether the ego box at rear-axle states (S, 7) overlaps any valid object box now
     (agents_now (S, N): the objects at the current step)."""
-    r = types.EGO.rear_axle_to_center_m
     h = ego_states[:, StateIndex.HEADING]
-    ex = ego_states[:, StateIndex.X] + r * np.cos(h)
-    ey = ego_states[:, StateIndex.Y] + r * np.sin(h)
+    ex, ey = controller_lib.rear_axle_to_center(ego_states[:, StateIndex.X], ego_states[:, StateIndex.Y], h)
     hit = geometry.boxes_overlap(ex[:, None], ey[:, None], h[:, None], types.EGO.length_m, types.EGO.width_m,
                                  agents_now.x, agents_now.y, agents_now.heading, agents_now.length,
                                  agents_now.width)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import scenes
-from r2lpl.model import anchors, features, perturb, planner, samples, targets
+from r2lpl.model import anchors, features, perturb, samples, targets
 from r2lpl.sim import controller
 
 from test_planner import TINY, scene_features, tiny_model

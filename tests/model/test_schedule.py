@@ -49,20 +49,16 @@ LPL = [lpl.LPLConfig(), lpl.LPLConfig(warmup_steps=5, lr=1e-3, min_lr=1e-4), lpl
 TOTALS = (1, 2, 3, 17, 200, 1234)
 
 
-@pytest.mark.parametrize("cfg", PRETRAIN)
-def test_pretraining_rates_are_the_old_formula_bit_for_bit(cfg) -> None:
-    for total in TOTALS:
-        old = [_old_pretrain_lr(i, total, cfg) for i in range(total + 2)]
-        assert [train.learning_rate(i, total, cfg) for i in range(total + 2)] == old
-        assert _optimiser_rates(total, lambda s: train.learning_rate(s, total, cfg)) == old[:total]
+CASES = ([("pretraining", train.learning_rate, _old_pretrain_lr, c) for c in PRETRAIN]
+         + [("round update", lpl.learning_rate, _old_lpl_lr, c) for c in LPL])
 
 
-@pytest.mark.parametrize("cfg", LPL)
-def test_round_update_rates_are_the_old_formula_bit_for_bit(cfg) -> None:
+@pytest.mark.parametrize("caller, rate, old_rate, cfg", CASES, ids=[f"{c[0]}-{i}" for i, c in enumerate(CASES)])
+def test_each_callers_rates_are_its_old_formula_bit_for_bit(caller, rate, old_rate, cfg) -> None:
     for total in TOTALS:
-        old = [_old_lpl_lr(i, total, cfg) for i in range(total + 2)]
-        assert [lpl.learning_rate(i, total, cfg) for i in range(total + 2)] == old
-        assert _optimiser_rates(total, lambda s: lpl.learning_rate(s, total, cfg)) == old[:total]
+        old = [old_rate(i, total, cfg) for i in range(total + 2)]
+        assert [rate(i, total, cfg) for i in range(total + 2)] == old, caller
+        assert _optimiser_rates(total, lambda s: rate(s, total, cfg)) == old[:total], caller
 
 
 def test_the_two_end_conventions() -> None:
