@@ -55,6 +55,7 @@ def main() -> None:
     ap.add_argument("--ego-state-dropout", type=float, default=None)
     ap.add_argument("--perturb", type=float, default=None, help="share of states with a perturbed copy")
     ap.add_argument("--rejoin-s", type=float, default=None)
+    ap.add_argument("--perturb-heading", type=float, default=None, help="heading offset bound [rad]")
     ap.add_argument("--hidden", type=int, default=None)
     ap.add_argument("--heads", type=int, default=None)
     ap.add_argument("--encoder-depth", type=int, default=None)
@@ -76,7 +77,8 @@ def main() -> None:
                                     "decoder_depth": args.decoder_depth}.items() if v is not None}
     planner_cfg = dataclasses.replace(planner_cfg, **model_over)
     perturb_cfg = train_lib.preset_perturb_config(args.preset)
-    perturb_over = {k: v for k, v in {"fraction": args.perturb, "rejoin_s": args.rejoin_s}.items() if v is not None}
+    perturb_over = {k: v for k, v in {"fraction": args.perturb, "rejoin_s": args.rejoin_s,
+                                      "heading_rad": args.perturb_heading}.items() if v is not None}
     perturb_cfg = dataclasses.replace(perturb_cfg, **perturb_over)
     train_cfg = train_lib.preset_train_config(args.preset, epochs=args.epochs, lr=args.lr, max_steps=args.max_steps,
                                               seed=args.seed)
