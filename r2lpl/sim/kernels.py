@@ -224,3 +224,115 @@ def best_hits(lane, s, lateral, lane_heading, heading, use_heading, out_lane, ou
             out_s[j], out_heading[j] = np.nan, np.nan
         else:
             out_s[j], out_heading[j] = np.float64(s[j, k]), np.float64(lane_heading[j, k])
+
+
+@numba.njit(**_JIT)
+def distance_to_features(feature, scale):
+    """Euclidean distance from every cell of a 2-D grid to the nearest True cell of ``feature``
+    (nx, ny), in cells times ``scale`` (float64). The squared distance is exact in int64
+    (Felzenszwalb & Huttenlocher's two passes: down each column, then the lower envelope of
+    parabolas along each row, intersections compared as integer fractions; both passes walk
+    memory in order), so the result is ``scipy.ndimage.distance_transform_edt(~feature) * scale``
+    to the last bit: both are exact, and the sum of two squared integers is exact in float64
+    (`maps.RoadMap._build_sdf`). Needs at least one True cell."""
+    nx, ny = feature.shape
+    none = np.int64(1) << np.int64(62)  # no feature in the column
+    g = np.empty((nx, ny), np.int64)  # squared distance down the column
+    last = np.full(ny, -1, np.int64)
+    for i in range(nx):
+        for j in range(ny):
+            if feature[i, j]:
+                last[j] = i
+                g[i, j] = 0
+            elif last[j] >= 0:
+                g[i, j] = (i - last[j]) * (i - last[j])
+            else:
+                g[i, j] = none
+    last[:] = -1
+    for i in range(nx - 1, -1, -1):
+        for j in range(ny):
+            if feature[i, j]:
+                last[j] = i
+            elif last[j] >= 0 and (last[j] - i) * (last[j] - i) < g[i, j]:
+                g[i, j] = (last[j] - i) * (last[j] - i)
+    out = np.empty((nx, ny), np.float64)
+    v = np.empty(ny, np.int64)  # columns of the parabolas of the envelope
+    zn = np.empty(ny, np.int64)  # z[k] = zn[k] / zd[k]: where parabola k starts to be lowest
+    zd = np.empty(ny, np.int64)
+    for i in range(nx):
+        k = -1
+        for q in range(ny):
+            if g[i, q] == none:
+                continue
+            fq = g[i, q] + q * q
+            num, den = np.int64(0), np.int64(1)
+            while k >= 0:
+                num = fq - (g[i, v[k]] + v[k] * v[k])
+                den = 2 * (q - v[k])
+                if k > 0 and num * zd[k] <= zn[k] * den:  # s <= z[k]: parabola k is never lowest
+                    k -= 1
+                else:
+                    break
+            k += 1
+            v[k], zn[k], zd[k] = q, num, den
+        top, k = k, 0
+        for p in range(ny):
+            while k < top and zn[k + 1] < p * zd[k + 1]:
+                k += 1
+            out[i, p] = np.sqrt(np.float64((p - v[k]) * (p - v[k]) + g[i, v[k]])) * scale
+    return out
+
+
+@numba.njit(**_JIT)
+def _point_to_segment(px, py, ax, ay, bx, by):
+    """GEOS's `Distance::pointToSegment` [m], operation for operation (so shapely's distances to
+    the last bit)."""
+    if ax == bx and ay == by:
+        return np.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay))
+    len2 = (bx - ax) * (bx - ax) + (by - ay) * (by - ay)
+    r = ((px - ax) * (bx - ax) + (py - ay) * (by - ay)) / len2
+    if r <= 0.0:
+        return np.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay))
+    if r >= 1.0:
+        return np.sqrt((px - bx) * (px - bx) + (py - by) * (py - by))
+    s = ((ay - py) * (bx - ax) - (ax - px) * (by - ay)) / len2
+    return abs(s) * np.sqrt(len2)
+
+
+@numba.njit(**_JIT)
+def nearest_segment_distance(px, py, seg, lo_x, lo_y, cell_m, grid_x, grid_y, cell_start, cell_segs):
+    """Distance [m] of each point (px, py) to the nearest segment seg (S, 4) = (ax, ay, bx, by):
+    `shapely.STRtree(segments).query_nearest(points, return_distance=True)`'s distances to the
+    last bit (the same GEOS arithmetic; the minimum does not depend on which tie wins). Segments
+    are listed per grid cell (CSR: cell_start (grid_x * grid_y + 1), cell_segs) of every cell their
+    bounding box touches; rings of cells around the point are searched until no unvisited cell can
+    hold a nearer segment."""
+    out = np.empty(px.shape[0], np.float64)
+    for j in range(px.shape[0]):
+        cx = min(max(np.int64(np.floor((px[j] - lo_x) / cell_m)), 0), grid_x - 1)
+        cy = min(max(np.int64(np.floor((py[j] - lo_y) / cell_m)), 0), grid_y - 1)
+        best = np.inf
+        ring = 0
+        while True:
+            for ix in range(cx - ring, cx + ring + 1):
+                if ix < 0 or ix >= grid_x:
+                    continue
+                step = 1 if (ix == cx - ring or ix == cx + ring) else 2 * ring
+                iy = cy - ring
+                while iy <= cy + ring:
+                    if iy >= 0 and iy < grid_y:
+                        cid = ix * grid_y + iy
+                        for q in range(cell_start[cid], cell_start[cid + 1]):
+                            g = cell_segs[q]
+                            d = _point_to_segment(px[j], py[j], seg[g, 0], seg[g, 1], seg[g, 2], seg[g, 3])
+                            if d < best:
+                                best = d
+                    iy += max(step, 1)
+            # every cell outside rings 0..ring lies at least ring cells from the point (the grid
+            # clamps points beyond it to its border cells, which only makes them farther)
+            if best <= ring * cell_m or (cx - ring <= 0 and cy - ring <= 0 and cx + ring >= grid_x - 1
+                                         and cy + ring >= grid_y - 1):
+                break
+            ring += 1
+        out[j] = best
+    return out

@@ -97,6 +97,36 @@ def polyline_heading(points: np.ndarray) -> np.ndarray:
     return np.r_[h, h[-1:]]
 
 
+def _distance_to(feature: np.ndarray, res: float) -> np.ndarray:
+    """Euclidean distance [m] of every cell (of side ``res`` [m]) to the nearest True cell of
+    ``feature``: the bits of ``scipy.ndimage.distance_transform_edt(~feature) * res``, 2-3x
+    sooner (kernels)."""
+    if not feature.any():
+        return scipy.ndimage.distance_transform_edt(~feature) * res
+    return kernels.distance_to_features(feature, float(res))
+
+
+def _nearest_segment_distance(x: np.ndarray, y: np.ndarray, segs: np.ndarray, cell_m: float = 2.0) -> np.ndarray:
+    """Distance [m] of points (x, y) to the nearest segment segs (S, 4) = (ax, ay, bx, by): the bits
+    of ``shapely.STRtree(segments).query_nearest(points, return_distance=True)`` (the same GEOS
+    arithmetic in kernels), several times sooner: segments are listed per cell of a grid."""
+    lo = np.minimum(segs[:, :2], segs[:, 2:]).min(0)
+    c0 = np.floor((np.minimum(segs[:, :2], segs[:, 2:]) - lo) / cell_m).astype(np.int64)  # (S, 2)
+    c1 = np.floor((np.maximum(segs[:, :2], segs[:, 2:]) - lo) / cell_m).astype(np.int64)
+    grid_x, grid_y = c1.max(0) + 1
+    span = c1 - c0 + 1
+    seg = np.repeat(np.arange(len(segs)), span[:, 0] * span[:, 1])
+    k = np.arange(len(seg)) - np.repeat(np.cumsum(span[:, 0] * span[:, 1]) - span[:, 0] * span[:, 1],
+                                        span[:, 0] * span[:, 1])  # index within the segment's box
+    cid = (c0[seg, 0] + k // span[seg, 1]) * grid_y + c0[seg, 1] + k % span[seg, 1]
+    order = np.argsort(cid, kind="stable")
+    cell_start = np.searchsorted(cid[order], np.arange(grid_x * grid_y + 1))
+    return kernels.nearest_segment_distance(
+        np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+        np.ascontiguousarray(segs, dtype=np.float64), float(lo[0]), float(lo[1]), float(cell_m),
+        int(grid_x), int(grid_y), cell_start.astype(np.int64), seg[order].astype(np.int64))
+
+
 class RoadMap:
     """Query structure for one map. Build with `RoadMap(map_data)`; immutable afterwards."""
 
@@ -284,8 +314,8 @@ class RoadMap:
             inside, iterations=2)
         ex, ey = np.nonzero(edge)
         inside[ex, ey] = shapely.contains_xy(self.drivable, lo[0] + ex * res, lo[1] + ey * res)
-        outside_d = scipy.ndimage.distance_transform_edt(~inside) * res
-        inside_d = scipy.ndimage.distance_transform_edt(inside) * res
+        outside_d = _distance_to(inside, res)
+        inside_d = _distance_to(~inside, res)
         # cell centres: half a cell from the boundary on either side
         sdf = np.where(inside, -(inside_d - 0.5 * res), outside_d - 0.5 * res)
         # Near the edge, where the compliance thresholds live, use exact distances: the
@@ -294,11 +324,8 @@ class RoadMap:
         if len(bx) and not self.drivable.is_empty:
             rings = shapely.get_rings(shapely.get_parts(self.drivable))
             coords = [np.asarray(r.coords) for r in rings]
-            segs = shapely.linestrings(np.concatenate(
-                [np.stack([c[:-1], c[1:]], 1) for c in coords if len(c) > 1]))
-            _, dist = shapely.STRtree(segs).query_nearest(
-                shapely.points(lo[0] + bx * res, lo[1] + by * res), return_distance=True,
-                all_matches=False)
+            segs = np.concatenate([np.concatenate([c[:-1, :2], c[1:, :2]], 1) for c in coords if len(c) > 1])
+            dist = _nearest_segment_distance(lo[0] + bx * res, lo[1] + by * res, segs)
             sdf[bx, by] = np.where(inside[bx, by], -dist, dist)
         self._sdf = sdf.astype(np.float32)
         self._sdf_lo, self._sdf_res = lo, res

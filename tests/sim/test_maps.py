@@ -117,3 +117,30 @@ def test_metric_lane_hits_and_best_lane_agree_with_lane_candidates_and_assign_la
     np.testing.assert_allclose(s, ref_s, atol=0.5)
     assert np.mean(np.abs(s - ref_s)[lane >= 0] < 1e-3) > 0.95
     assert np.isnan(s[lane < 0]).all() and (lane >= 0).sum() > 1000
+
+
+def test_the_compiled_distance_transform_gives_scipys_bits_on_random_masks() -> None:
+    import scipy.ndimage
+
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        nx, ny = rng.integers(1, 40, 2)
+        feature = rng.random((nx, ny)) < rng.choice([0.01, 0.05, 0.3, 0.9])
+        feature[rng.integers(nx), rng.integers(ny)] = True
+        want = scipy.ndimage.distance_transform_edt(~feature) * 0.1
+        assert maps._distance_to(feature, 0.1).tobytes() == want.tobytes()
+    empty = np.zeros((3, 4), bool)  # nothing to be near: scipy's answer, whatever it is
+    assert maps._distance_to(empty, 0.1).tobytes() == (scipy.ndimage.distance_transform_edt(~empty) * 0.1).tobytes()
+
+
+def test_the_gridded_nearest_segment_search_gives_shapelys_bits() -> None:
+    rng = np.random.default_rng(1)
+    a = rng.uniform(-20, 20, (300, 2))
+    segs = np.concatenate([a, a + rng.normal(0, 3, (300, 2))], 1)
+    segs[:5, 2:] = segs[:5, :2]  # degenerate segments (repeated ring points)
+    segs[5] = [-30.0, -30.0, 30.0, 25.0]  # one long diagonal
+    x, y = rng.uniform(-40, 40, 2000), rng.uniform(-40, 40, 2000)  # inside the grid and beyond it
+    _, want = shapely.STRtree(shapely.linestrings(segs.reshape(-1, 2, 2))).query_nearest(
+        shapely.points(x, y), return_distance=True, all_matches=False)
+    for cell_m in (0.5, 2.0, 50.0):
+        assert maps._nearest_segment_distance(x, y, segs, cell_m).tobytes() == want.tobytes()
