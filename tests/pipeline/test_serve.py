@@ -31,9 +31,12 @@ def _free_port() -> int:
 def test_serve_runs_a_deployment_and_stops_everything(tiny_set_dir, tmp_path) -> None:
     store, ready, port = tmp_path / "store", tmp_path / "ready.json", _free_port()
     log = open(tmp_path / "serve.log", "wb")
+    # the worker asks for scheduled runs every second, not every 10 s (Prefect's default): each
+    # deployment run below would otherwise wait up to 10 s to be picked up
+    env = {**os.environ, "PREFECT_WORKER_QUERY_SECONDS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "r2lpl.pipeline.serve", "--store", str(store), "--port", str(port),
                              "--no-ui", "--ready-file", str(ready)], cwd=serve.REPO, start_new_session=True,
-                            stdout=log, stderr=subprocess.STDOUT)
+                            env=env, stdout=log, stderr=subprocess.STDOUT)
     started: list[psutil.Process] = []
     try:
         deadline = time.monotonic() + 180
