@@ -80,21 +80,24 @@ def _objects_at_steps(agents_future: types.Trajectory, num_steps: int) -> types.
 def score_anchors(ego_state: np.ndarray, anchors_map_frame: np.ndarray, anchor_times_s: np.ndarray,
                   agents_future: types.Trajectory, categories: np.ndarray, road_map: maps_lib.RoadMap,
                   route: maps_lib.ReferencePath, scorer_cfg: scorer_lib.ScorerConfig = scorer_lib.ScorerConfig(),
-                  controller: str = "lqr") -> scorer_lib.ScoreResult:
+                  controller: str = "lqr", context: scorer_lib.ScoreContext | None = None
+                  ) -> scorer_lib.ScoreResult:
     """Q (METRICS.md "The rule-based trajectory score Q") of C anchors of one state.
 
     ego_state (7,) rear-axle dynamic state (controller.StateIndex); anchors_map_frame (C, 20, 3)
     map-frame rear-axle poses at anchor_times_s (20,) [s]; agents_future (N, F >= 41) the logged
     objects from now (index 0) at 0.1 s; categories (N,). The anchors are driven for
     horizon_s at dt (``controller`` "lqr": tracker + bicycle from the current state; "none":
-    as-is), then scored with the objects at the same times (NR).
+    as-is), then scored with the objects at the same times (NR). ``context``: the expert's
+    progress and the lights (`scorer.ScoreContext`); None: the state alone, no expert future.
     """
     steps = _score_steps(scorer_cfg)
     roll = scorer_lib.rollout_candidates(ego_state, anchors_map_frame, anchor_times_s, steps,
                                          scorer_cfg.dt, controller)
     objects = _objects_at_steps(agents_future, steps)
+    context = scorer_lib.ScoreContext.from_state(ego_state) if context is None else context
     return scorer_lib.score_candidates(roll.poses, roll.speed, objects, categories, road_map, route,
-                                       scorer_cfg, ego_accel=roll.accel)
+                                       scorer_cfg, ego_accel=roll.accel, context=context)
 
 
 def rollout_many(ego_states: np.ndarray, anchors_map_frame: np.ndarray, anchor_times_s: np.ndarray,
@@ -189,10 +192,13 @@ def expert_targets(ego_states: np.ndarray, expert_futures_ego_frame: np.ndarray,
         steps = _score_steps(cfg.scorer)
         roll = rollout_many(ego_states[moving], map_frame, library.times_s, steps, cfg.scorer.dt,
                             cfg.controller)
+        expert_end = anchors_lib.to_map_frame(fut[moving, -1:], ego_states[moving, :3])[:, 0]  # (S', 3) at 4 s
         for j, b in enumerate(moving):
             objects = _objects_at_steps(agents_futures.map(lambda a: np.asarray(a)[b]), steps)
+            p_e = scorer_lib.expert_progress(routes[b], np.stack([ego_states[b, :3], expert_end[j]]), np.ones(2, bool))
             res = scorer_lib.score_candidates(roll.poses[j], roll.speed[j], objects, np.asarray(categories)[b],
-                                              road_maps[b], routes[b], cfg.scorer, ego_accel=roll.accel[j])
+                                              road_maps[b], routes[b], cfg.scorer, ego_accel=roll.accel[j],
+                                              context=scorer_lib.ScoreContext.from_state(ego_states[b], p_e))
             scores[b] = res.q
     if still.any():
         ids[still, 0] = library.stop_index

@@ -9,7 +9,8 @@ No fast-math: numba does not fuse multiply-adds or reorder without it.
 
 - `newton_point`: projection of one point on a resampled path (`paths.BatchedPaths.project`);
 - `corridor_leaders`: the leader-on-corridor search of `paths.corridor_leaders`, steps 1-4;
-- `lane_hits`, `best_hits`: point-in-lane queries of `maps.MetricLaneGrid.hits` and `LaneHits.best`.
+- `lane_hits`, `best_hits`: point-in-lane queries of `maps.MetricLaneGrid.hits` and `LaneHits.best`;
+- `unsafe_following_m`: the lead search of `scorer.following_penalty`.
 """
 
 from __future__ import annotations
@@ -194,10 +195,11 @@ def lane_hits(local, cell32, grid_x, grid_y, cell_table, cell_count, table, seg_
 
 
 @numba.njit(**_JIT)
-def best_hits(lane, s, lateral, lane_heading, heading, use_heading, out_lane, out_s, out_heading):
+def best_hits(lane, s, lateral, lane_heading, heading, use_heading, out_lane, out_s, out_heading, out_lateral):
     """`maps.LaneHits.best` per point: the hit with the smallest |lateral| + 10 |heading
     difference| (float32, the difference wrapped to [-pi, pi]); the first on a tie; only points in
-    several lanes are ranked. Writes lane (NO_LANE = -1 none), s and lane heading (NaN none)."""
+    several lanes are ranked. Writes lane (NO_LANE = -1 none), s, lane heading and lateral offset
+    (NaN none)."""
     two_pi = np.float32(2.0 * np.pi)
     ten = np.float32(10.0)
     for j in range(lane.shape[0]):
@@ -221,6 +223,38 @@ def best_hits(lane, s, lateral, lane_heading, heading, use_heading, out_lane, ou
                     best, k = cost, q
         out_lane[j] = lane[j, k]
         if lane[j, k] < 0:
-            out_s[j], out_heading[j] = np.nan, np.nan
+            out_s[j], out_heading[j], out_lateral[j] = np.nan, np.nan, np.nan
         else:
             out_s[j], out_heading[j] = np.float64(s[j, k]), np.float64(lane_heading[j, k])
+            out_lateral[j] = np.float64(lateral[j, k])
+
+
+@numba.njit(**_JIT)
+def unsafe_following_m(ex, ey, eh, ev, elen, ewid, evalid, ox, oy, ovx, ovy, olen, owid, ovalid,
+                       min_gap, headway, dt, out):
+    """`scorer.following_penalty`'s metres of unsafe progress per candidate: ego (C, T) centres,
+    heading, speed, size, valid; lead candidates (N, T) centres, velocity, size, valid. Per step,
+    the lead is the nearest object whose centre is ahead along the ego heading and within the
+    summed half widths sideways (gap bumper to bumper); where it is slower than the ego and the gap
+    is below min_gap + headway x ego speed, the step adds (v_ego - v_lead) dt. Fills out (C,)."""
+    for c in range(ex.shape[0]):
+        total = 0.0
+        for t in range(ex.shape[1]):
+            if not evalid[c, t]:
+                continue
+            ch, sh = np.cos(eh[c, t]), np.sin(eh[c, t])
+            best, lead_v = np.inf, 0.0
+            for n in range(ox.shape[0]):
+                if not ovalid[n, t]:
+                    continue
+                dx, dy = ox[n, t] - ex[c, t], oy[n, t] - ey[c, t]
+                along = dx * ch + dy * sh
+                if along <= 0.0 or abs(dy * ch - dx * sh) > 0.5 * (ewid[c, t] + owid[n, t]):
+                    continue
+                gap = along - 0.5 * (elen[c, t] + olen[n, t])
+                if gap < best:
+                    best, lead_v = gap, ovx[n, t] * ch + ovy[n, t] * sh
+            v = ev[c, t]
+            if best < min_gap + headway * v and lead_v < v:
+                total += (v - lead_v) * dt
+        out[c] = total

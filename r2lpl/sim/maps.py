@@ -375,8 +375,8 @@ class LaneHits:
     lateral: np.ndarray  # (..., M) signed offset from its centreline, left + [m]
     heading: np.ndarray  # (..., M) centreline heading there [rad]
 
-    def best(self, heading: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(lane, s, lane heading) of the best hit per point, as `RoadMap.assign_lanes` ranks them:
+    def best(self, heading: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """(lane, s, lane heading, lateral offset [m]) of the best hit per point, as `RoadMap.assign_lanes` ranks them:
         the smallest |lateral| + 10 |heading difference|; only points in several lanes are ranked."""
         shape, m = self.lane.shape[:-1], self.lane.shape[-1]
         num = int(np.prod(shape))
@@ -384,10 +384,10 @@ class LaneHits:
         use_heading = heading is not None
         h = (np.broadcast_to(np.asarray(heading, dtype=self.heading.dtype), shape).reshape(-1) if use_heading
              else np.zeros(0, self.heading.dtype))
-        lane, s, lane_heading = np.empty(num, np.int64), np.empty(num), np.empty(num)
+        lane, s, lane_heading, lateral = np.empty(num, np.int64), np.empty(num), np.empty(num), np.empty(num)
         kernels.best_hits(flat(self.lane), flat(self.s), flat(self.lateral), flat(self.heading),
-                          np.ascontiguousarray(h), use_heading, lane, s, lane_heading)
-        return lane.reshape(shape), s.reshape(shape), lane_heading.reshape(shape)
+                          np.ascontiguousarray(h), use_heading, lane, s, lane_heading, lateral)
+        return lane.reshape(shape), s.reshape(shape), lane_heading.reshape(shape), lateral.reshape(shape)
 
 
 class MetricLaneGrid:

@@ -257,6 +257,7 @@ def lane_context(road: maps.RoadMap, x, y, heading, length, width, centre_lanes:
 def ego_map_signals(road: maps.RoadMap, x, y, heading, length, width, context: bool = True,
                     exact_off_road: bool = True) -> dict[str, np.ndarray]:
     """Per-point map signals of ego boxes (P,): ``lane`` (NO_LANE off lanes), ``s`` along it,
+    ``lateral`` the centre's signed offset from its centreline [m] (NaN off lanes),
     ``centre_lanes`` (P, M) every lane containing the centre, ``off_road_m`` (worst corner's
     distance outside the drivable surface), ``speed_limit``, and with ``context`` the
     `lane_context` flags ``off_one_lane`` and ``in_intersection``.
@@ -266,7 +267,7 @@ def ego_map_signals(road: maps.RoadMap, x, y, heading, length, width, context: b
     same drivable-area verdict, fewer lookups.
     """
     hits = maps.metric_lane_grid(road).hits(np.stack([x, y], -1))
-    lane, s, _ = hits.best(heading)
+    lane, s, _, lateral = hits.best(heading)
     if exact_off_road:
         off_road = road.distance_to_drivable(geometry.box_corners(x, y, heading, length, width)).max(-1)
     else:  # distance is 1-Lipschitz: a corner is at most the radius further out (+ raster slack)
@@ -274,7 +275,7 @@ def ego_map_signals(road: maps.RoadMap, x, y, heading, length, width, context: b
         k = np.flatnonzero(off_road >= DRIVABLE_VIOLATION_M - _SDF_SLACK_M)
         corners = geometry.box_corners(x[k], y[k], heading[k], length[k], width[k])
         off_road[k] = road.distance_to_drivable(corners).max(-1)
-    out = {"lane": lane, "s": s, "centre_lanes": hits.lane, "off_road_m": off_road,
+    out = {"lane": lane, "s": s, "lateral": lateral, "centre_lanes": hits.lane, "off_road_m": off_road,
            "speed_limit": np.where(lane >= 0, maps.metric_speed_limit(road)[np.maximum(lane, 0)], np.nan)}
     if context:
         out["off_one_lane"], out["in_intersection"] = lane_context(road, x, y, heading, length, width,

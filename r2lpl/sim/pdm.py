@@ -12,8 +12,9 @@ call serves B scenarios in lockstep, every step array code over the B x P x V pr
    (`speed_fractions` of the speed limit) behind the nearest forecast object on the path's
    corridor (`paths.corridor_leaders`, `idm`), stopping at red route connectors;
 3. simulate — each proposal through the LQR tracker and bicycle from the current state;
-4. score    — Q of METRICS.md against the forecasts (`score_proposals`, the metric functions
-   of `scorer.score_candidates` with per-scenario objects, routes and progress normalisation);
+4. score    — PDM-Closed's own scorer against the forecasts (`score_proposals`: the metric functions
+   of `scorer.score_candidates` under `scorer.PDM_CLOSED`, progress normalised by each scenario's best
+   proposal, not the method's Q with its expert cap, lane-centre, following and red-light terms);
 5. select   — per scenario the best proposal, its IDM rollout extended to the trajectory
    horizon; its un-simulated rear-axle poses are the plan.
 
@@ -73,7 +74,7 @@ class PDMConfig:
     emergency_decel_mps2: float = 4.0  # [m/s^2] stop profile, inside the comfort bound 4.05
     refit_each_step: bool = False  # True: controller.track refits the plan at every step
     pose_now: bool = True  # plans start with a pose now on the path (`with_pose_now`)
-    scorer: scorer.ScorerConfig = scorer.ScorerConfig()
+    scorer: scorer.ScorerConfig = scorer.PDM_CLOSED  # PDM-Closed's own scorer, not the method's Q
 
     @property
     def num_proposal_steps(self) -> int:
@@ -228,7 +229,7 @@ def simulate_proposals(ego_state: np.ndarray, poses: np.ndarray, cfg: PDMConfig,
 
 def score_proposals(states: np.ndarray, scene: np.ndarray, forecasts: types.Trajectory, categories: np.ndarray,
                     road_maps: list[maps.RoadMap], route: paths_lib.BatchedPaths, route_s_guess: np.ndarray,
-                    cfg: scorer.ScorerConfig = scorer.ScorerConfig()) -> scorer.ScoreResult:
+                    cfg: scorer.ScorerConfig = scorer.PDM_CLOSED) -> scorer.ScoreResult:
     """Q of C simulated candidates of B scenarios in one vectorised pass (map queries per map).
 
     states (C, T, 7) at dt ... T dt (controller.StateIndex); scene (C,) each candidate's scenario,

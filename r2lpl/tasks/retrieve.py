@@ -117,7 +117,8 @@ class SceneState:
 
     ``agents_future`` (N, 41) the logged objects from now (index 0) at 0.1 s, ego excluded,
     invalid past the log's end; ``expert_future`` (41, 3) the logged ego's rear-axle poses
-    from now and ``expert_speed_mps`` (41,), with ``expert_valid`` (41,).
+    from now and ``expert_speed_mps`` (41,), with ``expert_valid`` (41,); ``light_lanes`` (K,)
+    the road-map lanes with a light and ``light_states`` (K, 41) their TrafficLight codes from now.
     """
 
     scenario_id: str
@@ -132,6 +133,8 @@ class SceneState:
     expert_speed_mps: np.ndarray
     expert_valid: np.ndarray
     dt: float  # [s]
+    light_lanes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))  # (K,) lane indices
+    light_states: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 41), np.int8))  # (K, 41) from now
 
     def expert_at_anchor_times(self) -> tuple[np.ndarray, np.ndarray]:
         """The logged ego's rear-axle poses (20, 3) and validity (20,) at ANCHOR_TIMES_S."""
@@ -205,19 +208,28 @@ def restore_scene(source: runner_lib.SimBatch | types.Scenario, step: int, ego_s
         road_map = source.maps[row]
         route = source.routes[row] if route is None else route
         scenario_id, dt = source.scenario_ids[row], source.dt
+        keep = source.light_lanes[row] >= 0
+        light_lanes, light_states = source.light_lanes[row][keep], source.light_states[row][keep]
     else:
         if road_map is None:
             raise ValueError(f"restore_scene(scenario {source.scenario_id!r}): pass its road_map")
         log, categories = source.tracks, np.asarray(source.categories)
         route = runner_lib.route_reference_path(source, road_map) if route is None else route
         scenario_id, dt = source.scenario_id, source.dt
+        lights = sorted(source.traffic_lights.items())
+        light_lanes = np.array([road_map.lane_index[k] for k, _ in lights], np.int64)
+        light_states = np.array([v for _, v in lights], np.int8).reshape(len(lights), log.shape[-1])
     window = _window(log, step, SCORE_HORIZON_STEPS + 1)  # (N, 41)
+    states_now = np.zeros((len(light_lanes), SCORE_HORIZON_STEPS + 1), np.int8)  # UNKNOWN past the log
+    part = light_states[:, step:step + SCORE_HORIZON_STEPS + 1]
+    states_now[:, :part.shape[1]] = part
     agents = window.map(lambda a: a[1:])
     ego = window.map(lambda a: a[0])
     x, y = controller_lib.center_to_rear_axle(ego.x, ego.y, ego.heading)
     expert = np.stack([x, y, ego.heading], -1)
     return SceneState(scenario_id, int(step), np.asarray(ego_state, dtype=np.float64), ego_history, agents,
-                      categories[1:], road_map, route, expert, np.hypot(ego.vx, ego.vy), ego.valid.copy(), dt)
+                      categories[1:], road_map, route, expert, np.hypot(ego.vx, ego.vy), ego.valid.copy(), dt,
+                      light_lanes, states_now)
 
 
 def _window(tr: types.Trajectory, start: int, length: int) -> types.Trajectory:
@@ -309,10 +321,15 @@ def preselect_anchors(anchors_map_frame: np.ndarray, route: maps_lib.ReferencePa
 def rule_scores(scene: SceneState, anchors_map_frame: np.ndarray, cfg: RetrievalConfig = RetrievalConfig()
                 ) -> scorer_lib.ScoreResult:
     """METHOD.md §5 step 3: Q of map-frame anchors (C, 20, 3) at the scene's state, each driven
-    by the tracker from the current dynamic state (``cfg.controller``) against the logged objects."""
+    by the tracker from the current dynamic state (``cfg.controller``) against the logged objects,
+    progress capped by the logged expert's over the horizon, the logged lights at the same times."""
+    ends = [0, SCORE_HORIZON_STEPS]
+    context = scorer_lib.ScoreContext.from_state(
+        scene.ego_state, scorer_lib.expert_progress(scene.route, scene.expert_future[ends], scene.expert_valid[ends]),
+        scene.light_lanes, scene.light_states[:, 1:])
     return targets_lib.score_anchors(scene.ego_state, anchors_map_frame, anchors_lib.ANCHOR_TIMES_S,
                                      scene.agents_future, scene.categories, scene.road_map, scene.route,
-                                     cfg.scorer, cfg.controller)
+                                     cfg.scorer, cfg.controller, context)
 
 
 # ----------------------------------------------------------------------------- 4. signals

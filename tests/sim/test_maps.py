@@ -109,7 +109,7 @@ def test_metric_lane_hits_and_best_lane_agree_with_lane_candidates_and_assign_la
         assert ours == theirs, (k, xy[k])
     several = np.array([len(set(h[h >= 0].tolist())) > 1 for h in hits.lane])
     assert several.sum() > 100  # the junction's overlaps are exercised
-    lane, s, _ = hits.best(heading)
+    lane, s, _, _ = hits.best(heading)
     ref_lane, ref_s, _ = road.assign_lanes(xy, heading)
     np.testing.assert_array_equal(lane, ref_lane)
     # the same arc up to the joint overlap: both accept a point 0.5 m past an inner joint of a

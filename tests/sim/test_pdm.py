@@ -182,9 +182,9 @@ def test_batched_score_equals_the_scorer_per_scene(road) -> None:
         want = scorer.score_candidates(states[rows][..., :3], speed[rows], forecasts.map(lambda a: a[b]),
                                        obs.categories[b], obs.maps[b], obs.routes[b], cfg.scorer,
                                        ego_accel=states[rows][..., S.ACCELERATION])
-        for name, value in want.components.items():
+        for name, value in got.components.items():  # PDM's terms (the scorer's extra ones are off in PDM_CLOSED)
             atol = 1e-3 if name == "progress" else 0.0
-            np.testing.assert_allclose(got.components[name][rows], value, atol=atol, err_msg=name)
+            np.testing.assert_allclose(value[rows], want.components[name], atol=atol, err_msg=name)
         np.testing.assert_allclose(got.q[rows], want.q, atol=1e-3)
     for name in ("no_at_fault_collision", "drivable_area", "ttc"):  # the candidates exercise each
         assert 0.0 < got.components[name].mean() < 1.0, name
