@@ -26,7 +26,7 @@ import functools
 import numpy as np
 from scipy.linalg import lapack
 
-from r2lpl.sim import types
+from r2lpl.sim import kernels, types
 
 _TIME_TOL_S = 1e-6  # [s] times closer than this are equal
 LOG_DT_S = 0.1  # [s] nuPlan's log and simulation step (METRICS.md)
@@ -396,14 +396,16 @@ def track(state, ref_poses, ref_times_s, dt: float, lqr_cfg: LQRConfig = LQRConf
 
 
 def track_fixed_plans(state, grid_poses, dt: float, lqr_cfg: LQRConfig = LQRConfig(),
-                      bicycle_cfg: BicycleConfig = BicycleConfig()) -> np.ndarray:
+                      bicycle_cfg: BicycleConfig = BicycleConfig(), compiled: bool = True) -> np.ndarray:
     """(B, K, 7) states after each of K steps of dt tracking fixed plans, fitted once.
 
     grid_poses (B, K + 1, 3): each plan's rear-axle poses at 0, dt, ..., K dt from now (the
     current pose first). As tuplan_garage's BatchLQRTracker (what PDM scores proposals with):
     velocity and curvature are fitted once over the whole plan and sliced at every step (the
     windows held at the plan's end), instead of `track`'s refit of the remaining plan per step.
-    Needs dt = the LQR discretisation (0.1 s).
+    Needs dt = the LQR discretisation (0.1 s). ``compiled``: the step loop as one compiled pass
+    (`kernels.track_fixed_plans`, ~10x faster); False: `lqr_law` and `bicycle_step` over the batch.
+    The two agree to rounding (sums in another order): within 1e-9 m over 4 s (tested).
     """
     assert abs(lqr_cfg.discretization_time_s - dt) < 1e-9, "the one-fit tracker needs dt = LQR discretisation"
     state = np.asarray(state, dtype=np.float64)
@@ -413,6 +415,15 @@ def track_fixed_plans(state, grid_poses, dt: float, lqr_cfg: LQRConfig = LQRConf
     velocity, curvature = fit_velocity_curvature_profiles(
         ref[..., 0], ref[..., 1], ref[..., 2], dt, lqr_cfg.jerk_penalty, lqr_cfg.curvature_rate_penalty)  # (B, K)
     horizon = lqr_cfg.tracking_horizon
+    if compiled:
+        (q_v,), (r_a,), (r_s,) = lqr_cfg.q_longitudinal, lqr_cfg.r_longitudinal, lqr_cfg.r_lateral
+        kernels.track_fixed_plans(
+            np.ascontiguousarray(state), np.ascontiguousarray(ref), np.ascontiguousarray(velocity),
+            np.ascontiguousarray(curvature), horizon, lqr_cfg.discretization_time_s, q_v, r_a,
+            np.asarray(lqr_cfg.q_lateral, dtype=np.float64), r_s, lqr_cfg.wheel_base_m, lqr_cfg.stopping_velocity_m_s,
+            lqr_cfg.stopping_proportional_gain, bicycle_cfg.accel_time_constant_s,
+            bicycle_cfg.steering_time_constant_s, bicycle_cfg.max_steering_angle_rad, float(dt), out)
+        return out
     window = np.minimum(np.arange(steps)[:, None] + np.arange(horizon), steps - 1)  # (K, N)
     for k in range(steps):
         accel, rate = lqr_law(state, ref[:, k, 0], ref[:, k, 1], ref[:, k, 2],

@@ -258,3 +258,140 @@ def unsafe_following_m(ex, ey, eh, ev, elen, ewid, evalid, ox, oy, ovx, ovy, ole
             if best < min_gap + headway * v and lead_v < v:
                 total += (v - lead_v) * dt
         out[c] = total
+
+
+@numba.njit(**_JIT)
+def _wrap_angle(a):
+    """`types.wrap_angle` of a scalar: to (-pi, pi]."""
+    out = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
+    return np.pi if out == -np.pi else out
+
+
+@numba.njit(**_JIT)
+def _wrap_rint(a):
+    """`controller._wrap` of a scalar: to [-pi, pi] by rounding turns."""
+    two_pi = 2.0 * np.pi
+    return a - two_pi * np.rint(a * (1.0 / two_pi))
+
+
+@numba.njit(**_JIT)
+def track_fixed_plans(state, ref, velocity, curvature, horizon, step, q_v, r_a, q_lat, r_s, wheel_base,
+                      stop_speed, stop_gain, accel_tau, steering_tau, max_steering, dt, out):
+    """`controller.track_fixed_plans`'s loop per row: at each of K steps the LQR law of
+    `controller.lqr_law` on the plan's pose k, reference speed and curvature window (the fits
+    velocity, curvature (B, K) sliced, held at the end), then `controller.bicycle_step`.
+    state (B, 7); ref (B, K + 1, 3); q_lat (3,); fills out (B, K, 7). The horizon sums run in index
+    order (the numpy path sums them with matrix products: equal to rounding, tested)."""
+    num, steps = ref.shape[0], ref.shape[1] - 1
+    lever = horizon * step
+    vdt = np.empty(horizon)
+    later = np.empty(horizon)
+    for b in range(num):
+        x, y, h, v, a, steer = state[b, 0], state[b, 1], state[b, 2], state[b, 3], state[b, 4], state[b, 5]
+        for k in range(steps):
+            # the LQR law
+            ref_speed = velocity[b, min(k + horizon, steps - 1)]
+            accel = -lever * q_v * (v - ref_speed) / (lever * q_v * lever + r_a)
+            rx, ry, rh = ref[b, k, 0], ref[b, k, 1], ref[b, k, 2]
+            dx, dy = x - rx, y - ry
+            lateral = -dx * np.sin(rh) + dy * np.cos(rh)
+            heading_err = _wrap_angle(h - rh)
+            for j in range(horizon):
+                vdt[j] = v * step + accel * (j * step * step)
+            acc = 0.0
+            for j in range(horizon - 1, -1, -1):  # later[j] = sum of vdt after j
+                later[j] = acc
+                acc += vdt[j]
+            sum_vdt = 0.0
+            sum_inc = 0.0
+            sum_inc_later = 0.0
+            b0 = 0.0
+            b1 = 0.0
+            for j in range(horizon):
+                inc = vdt[j] * (steer / wheel_base - curvature[b, min(k + j, steps - 1)])
+                b_inc = vdt[j] * (j * step / wheel_base)
+                sum_vdt += vdt[j]
+                sum_inc += inc
+                sum_inc_later += inc * later[j]
+                b0 += b_inc * later[j]
+                b1 += b_inc
+            z0 = lateral + heading_err * sum_vdt + sum_inc_later
+            z1 = _wrap_rint(heading_err + sum_inc)
+            z2 = _wrap_rint(steer)
+            b2 = horizon * step
+            num_ = q_lat[0] * b0 * z0 + q_lat[1] * b1 * z1 + q_lat[2] * b2 * z2
+            den = q_lat[0] * b0 * b0 + q_lat[1] * b1 * b1 + q_lat[2] * b2 * b2 + r_s
+            rate = -num_ / den
+            if ref_speed <= stop_speed and v <= stop_speed:
+                accel = -stop_gain * (v - ref_speed)
+                rate = 0.0
+            # the bicycle
+            lagged_accel = a + dt / (dt + accel_tau) * (accel - a)
+            ideal = steer + dt * rate
+            lagged_steer = steer + dt / (dt + steering_tau) * (ideal - steer)
+            lagged_rate = (lagged_steer - steer) / dt
+            nx = x + v * np.cos(h) * dt
+            ny = y + v * np.sin(h) * dt
+            nh = _wrap_angle(h + v * np.tan(steer) / wheel_base * dt)
+            nv = v + lagged_accel * dt
+            ns = min(max(steer + lagged_rate * dt, -max_steering), max_steering)
+            x, y, h, v, a, steer = nx, ny, nh, nv, lagged_accel, ns
+            out[b, k, 0], out[b, k, 1], out[b, k, 2], out[b, k, 3] = x, y, h, v
+            out[b, k, 4], out[b, k, 5], out[b, k, 6] = a, steer, lagged_rate
+
+
+@numba.njit(**_JIT)
+def drivable_distance(sdf, lo_x, lo_y, res, x, y, out):
+    """`maps.RoadMap.distance_to_drivable` per point (x, y (P,) [m]): the bilinear signed distance
+    raster ``sdf`` (float32) at the point, clamped to the raster, plus the distance beyond it.
+    The array code's arithmetic, in its order: the same bits."""
+    nx, ny = sdf.shape
+    for j in range(x.shape[0]):
+        g0, g1 = (x[j] - lo_x) / res, (y[j] - lo_y) / res
+        gx = min(max(g0, 0.0), nx - 1.001)
+        gy = min(max(g1, 0.0), ny - 1.001)
+        ix, iy = np.int64(gx), np.int64(gy)
+        fx, fy = gx - ix, gy - iy
+        v = (np.float64(sdf[ix, iy]) * (1 - fx) * (1 - fy) + np.float64(sdf[ix + 1, iy]) * fx * (1 - fy)
+             + np.float64(sdf[ix, iy + 1]) * (1 - fx) * fy + np.float64(sdf[ix + 1, iy + 1]) * fx * fy)
+        out[j] = v + np.hypot(g0 - gx, g1 - gy) * res
+
+
+@numba.njit(**_JIT)
+def nearest_path_points(px, py, cell_start, cell_points, ox, oy, cell, nx, ny, x, y, out):
+    """`maps.ReferencePath.project`'s nearest-point search: for each query (x, y (M,)), the index of
+    the nearest path point (px, py (P,)), by rings of grid cells around the query's cell (points
+    sorted by cell: cell_points[cell_start[c]:cell_start[c + 1]], cell c = ix * ny + iy) until no
+    unvisited cell can hold a nearer point. Ties go to the first point found. Fills out (M,)."""
+    for q in range(x.shape[0]):
+        qx, qy = x[q], y[q]
+        cx = np.int64(np.floor((qx - ox) / cell))
+        cy = np.int64(np.floor((qy - oy) / cell))
+        # rings needed to reach the grid at all, and to cover it
+        reach = max(max(-cx, cx - (nx - 1)), max(-cy, cy - (ny - 1)), 0)
+        last = reach + max(nx, ny)
+        best, best_i = np.inf, -1
+        r = reach
+        while r <= last:
+            xlo, xhi = max(cx - r, 0), min(cx + r, nx - 1)
+            ylo, yhi = max(cy - r, 0), min(cy + r, ny - 1)
+            for i in range(xlo, xhi + 1):
+                edge = i == cx - r or i == cx + r
+                j = ylo
+                while j <= yhi:
+                    if edge or j == cy - r or j == cy + r:
+                        c = i * ny + j
+                        for k in range(cell_start[c], cell_start[c + 1]):
+                            p = cell_points[k]
+                            dx, dy = px[p] - qx, py[p] - qy
+                            d = dx * dx + dy * dy
+                            if d < best:
+                                best, best_i = d, p
+                        j += 1
+                    else:  # inside the ring: jump to its far side
+                        j = cy + r if cy + r > j else j + 1
+            # every point of ring r + 1 and beyond is at least r cells away
+            if best_i >= 0 and np.sqrt(best) <= r * cell:
+                break
+            r += 1
+        out[q] = best_i

@@ -26,6 +26,7 @@ SDF_RESOLUTION_M = 0.1
 SDF_EXACT_BAND_M = 0.8  # cells this close to the edge get exact distances
 LANE_GRID_CELL_M = 4.0
 REFERENCE_SPACING_M = 0.25
+PATH_GRID_CELL_M = 2.0  # [m] cell of a reference path's nearest-point grid
 NO_LANE = -1
 
 
@@ -67,6 +68,31 @@ class ReferencePath:
     def _tree(self) -> scipy.spatial.cKDTree:
         return scipy.spatial.cKDTree(self.xy)
 
+    @functools.cached_property
+    def _grid(self) -> tuple:
+        """The path's points bucketed in square cells of PATH_GRID_CELL_M for
+        `kernels.nearest_path_points`: (x, y, cell start (C + 1,), points by cell (P,), origin x,
+        origin y, cell size, cells along x, cells along y)."""
+        xy = np.ascontiguousarray(self.xy, dtype=np.float64)
+        lo = xy.min(0)
+        ij = np.floor((xy - lo) / PATH_GRID_CELL_M).astype(np.int64)
+        nx, ny = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
+        cell = ij[:, 0] * ny + ij[:, 1]
+        order = np.argsort(cell, kind="stable").astype(np.int64)
+        start = np.searchsorted(cell[order], np.arange(nx * ny + 1)).astype(np.int64)
+        return (np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), start, order, float(lo[0]),
+                float(lo[1]), PATH_GRID_CELL_M, nx, ny)
+
+    def nearest_point(self, xy: np.ndarray, compiled: bool = True) -> np.ndarray:
+        """(M,) index of the path point nearest each of the points (M, 2): a compiled grid search
+        (`kernels.nearest_path_points`), or with ``compiled`` False the k-d tree; the same nearest
+        distance (ties may pick another point at it; tested)."""
+        if not compiled or len(xy) == 0:
+            return self._tree.query(xy)[1]
+        out = np.empty(len(xy), np.int64)
+        kernels.nearest_path_points(*self._grid, np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), out)
+        return out
+
     @property
     def length(self) -> float:
         return float(self.s[-1])
@@ -75,7 +101,7 @@ class ReferencePath:
         """Arc length s [m], signed lateral offset [m] (left +) and path heading at points (...,2)."""
         pts = np.asarray(xy, dtype=np.float64)
         flat = pts.reshape(-1, 2)
-        _, i = self._tree.query(flat)
+        i = self.nearest_point(flat)
         h = self.heading[i]
         d = flat - self.xy[i]
         along = d[:, 0] * np.cos(h) + d[:, 1] * np.sin(h)
@@ -305,6 +331,16 @@ class RoadMap:
 
     def distance_to_drivable(self, xy: np.ndarray) -> np.ndarray:
         """Signed distance [m] of points (...,2) to the drivable edge: > 0 outside, < 0 inside."""
+        pts = np.asarray(xy, dtype=np.float64)
+        flat = pts.reshape(-1, 2)
+        out = np.empty(len(flat))
+        kernels.drivable_distance(self._sdf, float(self._sdf_lo[0]), float(self._sdf_lo[1]), float(self._sdf_res),
+                                  np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1]), out)
+        return out.reshape(pts.shape[:-1])
+
+    def distance_to_drivable_array(self, xy: np.ndarray) -> np.ndarray:
+        """`distance_to_drivable` as array code (bilinear raster lookup plus the distance beyond
+        the raster): the compiled kernel's reference, bit for bit (tested)."""
         pts = np.asarray(xy, dtype=np.float64)
         g = (pts - self._sdf_lo) / self._sdf_res
         nx, ny = self._sdf.shape

@@ -221,7 +221,9 @@ def simulate_proposals(ego_state: np.ndarray, poses: np.ndarray, cfg: PDMConfig,
             out[:, k] = state = controller_lib.track(state, poses, times - k * dt, dt, lqr)
         return out
     ref = np.concatenate([state[:, None, :3], poses], 1)  # (C, K + 1, 3) at 0, dt, ..., K dt
-    return controller_lib.track_fixed_plans(state, ref, dt, lqr)
+    # the numpy path: the compiled one agrees only to rounding, and the expert of the synthetic
+    # sets drives with this planner (their bytes stay those of the array code)
+    return controller_lib.track_fixed_plans(state, ref, dt, lqr, compiled=False)
 
 
 # ----------------------------------------------------------------------------- 4. score

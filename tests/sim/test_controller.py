@@ -398,3 +398,25 @@ def test_track_time_at_batch_256(capsys):
         lines.append(f"track, B=256, {label}: {best * 1e3:.3f} ms per call")
     with capsys.disabled():
         print("\n" + "\n".join(lines))
+
+
+def test_the_compiled_fixed_plan_tracker_matches_the_array_code() -> None:
+    """kernels.track_fixed_plans against lqr_law + bicycle_step over the batch: random curved plans
+    (some stopping, some from standstill), 40 steps; equal to rounding (1e-9 m, rad, m/s)."""
+    rng = np.random.default_rng(3)
+    num, steps, dt = 64, 40, 0.1
+    state = np.zeros((num, controller.NUM_STATES))
+    state[:, controller.StateIndex.VELOCITY] = rng.uniform(0.0, 15.0, num)
+    state[:, controller.StateIndex.HEADING] = rng.uniform(-np.pi, np.pi, num)
+    state[:, controller.StateIndex.STEERING_ANGLE] = rng.uniform(-0.1, 0.1, num)
+    t = dt * np.arange(steps + 1)
+    speed = np.maximum(rng.uniform(0.0, 15.0, num)[:, None] + rng.uniform(-4.0, 2.0, num)[:, None] * t, 0.0)
+    heading = state[:, None, controller.StateIndex.HEADING] + rng.uniform(-0.4, 0.4, num)[:, None] * t
+    dist = np.concatenate([np.zeros((num, 1)), np.cumsum(speed[:, 1:] * dt, 1)], 1)
+    step_xy = np.diff(dist, axis=1, prepend=0.0)
+    grid = np.stack([np.cumsum(step_xy * np.cos(heading), 1), np.cumsum(step_xy * np.sin(heading), 1), heading], -1)
+    state[:, 0], state[:, 1] = grid[:, 0, 0], grid[:, 0, 1]
+    fast = controller.track_fixed_plans(state, grid, dt)
+    slow = controller.track_fixed_plans(state, grid, dt, compiled=False)
+    assert np.abs(fast - slow).max() < 1e-9
+    assert np.abs(np.diff(slow[..., controller.StateIndex.VELOCITY], axis=1)).max() > 0.1  # not a trivial case

@@ -117,3 +117,25 @@ def test_metric_lane_hits_and_best_lane_agree_with_lane_candidates_and_assign_la
     np.testing.assert_allclose(s, ref_s, atol=0.5)
     assert np.mean(np.abs(s - ref_s)[lane >= 0] < 1e-3) > 0.95
     assert np.isnan(s[lane < 0]).all() and (lane >= 0).sum() > 1000
+
+
+def test_the_compiled_drivable_distance_equals_the_array_code_bit_for_bit() -> None:
+    road = maps.RoadMap(_curve_map())
+    rng = np.random.default_rng(0)
+    lo, hi = road._sdf_lo - 30.0, road._sdf_lo + np.array(road._sdf.shape) * road._sdf_res + 30.0
+    pts = rng.uniform(lo, hi, (5000, 2))  # inside the raster and beyond every edge
+    np.testing.assert_array_equal(road.distance_to_drivable(pts), road.distance_to_drivable_array(pts))
+    assert road.distance_to_drivable(pts.reshape(50, 100, 2)).shape == (50, 100)
+
+
+def test_the_grid_nearest_path_point_is_as_near_as_the_kd_trees() -> None:
+    road = maps.RoadMap(_curve_map())
+    path = road.reference_path([road.data.lanes[0].lane_id])
+    rng = np.random.default_rng(1)
+    lo, hi = path.xy.min(0) - 80.0, path.xy.max(0) + 80.0
+    pts = np.concatenate([rng.uniform(lo, hi, (3000, 2)),  # far and near
+                          path.xy[::7] + rng.normal(0.0, 1.0, (len(path.xy[::7]), 2))])  # on the path
+    grid, tree = path.nearest_point(pts), path.nearest_point(pts, compiled=False)
+    d = lambda i: np.hypot(*(path.xy[i] - pts).T)  # noqa: E731
+    np.testing.assert_array_equal(d(grid), d(tree))
+    assert (grid == tree).mean() > 0.99  # only exact ties may differ
