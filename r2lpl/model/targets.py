@@ -195,7 +195,8 @@ def expert_targets(ego_states: np.ndarray, expert_futures_ego_frame: np.ndarray,
         expert_end = anchors_lib.to_map_frame(fut[moving, -1:], ego_states[moving, :3])[:, 0]  # (S', 3) at 4 s
         for j, b in enumerate(moving):
             objects = _objects_at_steps(agents_futures.map(lambda a: np.asarray(a)[b]), steps)
-            p_e = scorer_lib.expert_progress(routes[b], np.stack([ego_states[b, :3], expert_end[j]]), np.ones(2, bool))
+            p_e = scorer_lib.expert_progress(routes[b], np.stack([ego_states[b, :3], expert_end[j]]),
+                                             np.ones(2, bool))
             res = scorer_lib.score_candidates(roll.poses[j], roll.speed[j], objects, np.asarray(categories)[b],
                                               road_maps[b], routes[b], cfg.scorer, ego_accel=roll.accel[j],
                                               context=scorer_lib.ScoreContext.from_state(ego_states[b], p_e))

@@ -412,7 +412,8 @@ class LaneHits:
     heading: np.ndarray  # (..., M) centreline heading there [rad]
 
     def best(self, heading: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
-        """(lane, s, lane heading, lateral offset [m]) of the best hit per point, as `RoadMap.assign_lanes` ranks them:
+        """(lane, s, lane heading, lateral offset [m]) of the best hit per point, as
+        `RoadMap.assign_lanes` ranks them:
         the smallest |lateral| + 10 |heading difference|; only points in several lanes are ranked."""
         shape, m = self.lane.shape[:-1], self.lane.shape[-1]
         num = int(np.prod(shape))

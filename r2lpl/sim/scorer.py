@@ -210,7 +210,8 @@ def score_candidates(ego_poses: np.ndarray, ego_speed: np.ndarray, agents: types
         s, _, _ = route.project(np.concatenate([[[now_x, now_y]], np.stack([ego.x[:, -1], ego.y[:, -1]], -1)]))
         s_now, progress_m, v0 = float(s[0]), s[1:] - s[0], float(context.speed_now_mps)
     has_lights = context is not None and cfg.red_light and len(context.light_lanes) > 0
-    comp["red_light"] = (red_light_penalty(ego, road_map, route, s_now, context, cfg) if has_lights else np.ones(num_cand))
+    comp["red_light"] = (red_light_penalty(ego, road_map, route, s_now, context, cfg) if has_lights
+                         else np.ones(num_cand))
     multiplier = np.prod([comp[k] for k in MULTIPLIERS], axis=0)
     counted = multiplier > 0
     if cfg.progress_needs_ttc:
@@ -304,7 +305,8 @@ def following_penalty(ego: collisions.EgoBoxes, objects: collisions.ObjectBoxes,
     k = np.flatnonzero(near & np.isin(objects.category[0], LEAD_CATEGORIES))
     unsafe = np.zeros(ego.x.shape[0])
     if len(k):
-        o = [np.ascontiguousarray(getattr(objects, f)[0, k]) for f in ("x", "y", "vx", "vy", "length", "width", "valid")]
+        o = [np.ascontiguousarray(getattr(objects, f)[0, k])
+             for f in ("x", "y", "vx", "vy", "length", "width", "valid")]
         kernels.unsafe_following_m(ego.x, ego.y, ego.heading, ego.speed, ego.length, ego.width, ego.valid, *o,
                                    cfg.following_min_gap_m, cfg.following_headway_s, cfg.dt, unsafe)
     excess = np.maximum(0.0, unsafe - cfg.following_tolerance_m)
