@@ -26,31 +26,92 @@ def mean_over_valid(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return (values * valid).sum() / valid.sum().clamp(min=1.0)
 
 
+TEACHER_TARGETS = ("argmax", "soft")  # L_AS's first term: -log q^θ_{i*} (METHOD.md §3) | soft CE over P
+
+
+def loss_positives(target_scores: torch.Tensor, candidate_mask: torch.Tensor,
+                   positive_margin: float | None = None) -> torch.Tensor:
+    """(B, C) bool, the positives P of L_AS: candidates with y > 0 and, with a margin,
+    y >= y* - positive_margin (y* the sample's best score; METHOD.md §5.6: y > 0 holds for every
+    valid anchor, so without a margin nearly every retrieved anchor is a positive)."""
+    mask = candidate_mask.bool()
+    y = torch.where(mask, target_scores, torch.zeros((), dtype=target_scores.dtype))
+    positive = mask & (y > 0)
+    if positive_margin is not None:
+        best = torch.where(positive, y, torch.full((), -torch.inf, dtype=y.dtype)).amax(dim=1, keepdim=True)
+        positive &= y >= best - float(positive_margin)
+    return positive
+
+
+def positive_target(target_scores: torch.Tensor, positive: torch.Tensor, label_smoothing: float = 0.0
+                    ) -> torch.Tensor:
+    """(B, C) the soft teacher distribution over the positives P (ours, deviation from METHOD.md §3's
+    single teacher i*): t_i = (1 - ls) y_i / sum_P y_j + ls / |P| on P, 0 elsewhere, so tied
+    positives get equal mass whichever of them argmax would have named (the code's loss: label
+    smoothing 0.1-0.2 over the positives). Rows without a positive are all 0."""
+    y = torch.where(positive, target_scores, torch.zeros((), dtype=target_scores.dtype))
+    q_y = y / y.sum(dim=1, keepdim=True).clamp(min=torch.finfo(y.dtype).tiny)
+    count = positive.sum(dim=1, keepdim=True).clamp(min=1).to(y.dtype)
+    t = (1.0 - label_smoothing) * q_y + label_smoothing / count
+    return torch.where(positive, t, torch.zeros((), dtype=y.dtype))
+
+
 def anchor_score_loss(logits: torch.Tensor, target_scores: torch.Tensor, candidate_mask: torch.Tensor,
-                      eps: float = 1.0, lambda_kl: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
+                      eps: float = 1.0, lambda_kl: float = 0.1, positive_margin: float | None = None,
+                      teacher_target: str = "argmax", label_smoothing: float = 0.0
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """L_AS of METHOD.md §3 per sample over its candidate subset.
 
     logits z (B, C); target_scores y (B, C) >= 0, 0 for negatives; candidate_mask (B, C) True
-    for real candidates (padding False). With positives P = {i in C : y_i > 0}:
+    for real candidates (padding False). With positives P = `loss_positives` (y_i > 0, and
+    y_i >= y* - positive_margin when a margin is given):
       i*    = argmax_i y_i                      (the teacher; first on ties)
       q^Y_i = y_i / sum_{j in P} y_j            (i in P)
       q^θ_i = softmax(z_i / eps) over C
-      L     = -log q^θ_{i*} + lambda_kl * sum_{i in P} q^Y_i (log q^Y_i - log q^θ_i)
+      L     = CE + lambda_kl * sum_{i in P} q^Y_i (log q^Y_i - log q^θ_i)
+    with CE = -log q^θ_{i*} (teacher_target "argmax", METHOD.md) or, "soft" (ours), the soft
+    cross-entropy -sum_P t_i log q^θ_i to `positive_target` (label_smoothing over P).
     Returns (loss (B,), teacher (B,) column of i*, -1 where the sample has no positive: its
     loss is 0 and `mean_over_valid(loss, teacher >= 0)` leaves it out).
     """
+    if teacher_target not in TEACHER_TARGETS:
+        raise ValueError(f"teacher_target {teacher_target!r}: choose one of {TEACHER_TARGETS}")
     mask = candidate_mask.bool()
     y = torch.where(mask, target_scores.to(logits.dtype), torch.zeros((), dtype=logits.dtype))
-    positive = mask & (y > 0)
+    positive = loss_positives(y, mask, positive_margin)
     has_positive = positive.any(dim=1)
     teacher = torch.where(has_positive, torch.argmax(torch.where(positive, y, -1.0), dim=1), -1)
     log_q_theta = torch.log_softmax((logits / eps).masked_fill(~mask, _MASKED_LOGIT), dim=1)  # (B, C)
-    ce = -log_q_theta.gather(1, teacher.clamp(min=0)[:, None])[:, 0]
-    q_y = y / y.sum(dim=1, keepdim=True).clamp(min=torch.finfo(y.dtype).tiny)
+    zero = torch.zeros((), dtype=y.dtype)
+    if teacher_target == "soft":
+        t = positive_target(y, positive, label_smoothing)
+        ce = -torch.where(positive, t * log_q_theta, zero).sum(dim=1)
+    else:
+        ce = -log_q_theta.gather(1, teacher.clamp(min=0)[:, None])[:, 0]
+    y_pos = torch.where(positive, y, zero)
+    q_y = y_pos / y_pos.sum(dim=1, keepdim=True).clamp(min=torch.finfo(y.dtype).tiny)
     log_q_y = torch.log(torch.where(positive, q_y, torch.ones((), dtype=y.dtype)))  # 0 off P
-    kl = torch.where(positive, q_y * (log_q_y - log_q_theta), torch.zeros((), dtype=y.dtype)).sum(dim=1)
+    kl = torch.where(positive, q_y * (log_q_y - log_q_theta), zero).sum(dim=1)
     loss = torch.where(has_positive, ce + lambda_kl * kl, torch.zeros((), dtype=logits.dtype))
     return loss, teacher
+
+
+def target_entropy(target_scores: torch.Tensor, candidate_mask: torch.Tensor,
+                   positive_margin: float | None = None) -> torch.Tensor:
+    """(B,) entropy [nats] of q^Y over the positives P (METHOD.md §3; `loss_positives`), NaN for a
+    row without a positive: log |P| when q^Y is uniform, 0 for one positive."""
+    y = target_scores.double()
+    positive = loss_positives(y, candidate_mask, positive_margin)
+    return distribution_entropy(torch.log(torch.where(positive, y, torch.ones((), dtype=y.dtype))), positive)
+
+
+def distribution_entropy(log_weights: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B,) entropy [nats] of softmax(log_weights) over the masked dimensions (B, M); NaN where a
+    row has none (the round diagnostics leave such rows out of their means)."""
+    mask = mask.bool()
+    log_p = torch.log_softmax(log_weights.double().masked_fill(~mask, _MASKED_LOGIT), dim=1)
+    h = -torch.where(mask, log_p.exp() * log_p, torch.zeros((), dtype=log_p.dtype)).sum(dim=1)
+    return torch.where(mask.any(dim=1), h, torch.full((), torch.nan, dtype=h.dtype))
 
 
 def candidate_subset(target_ids: torch.Tensor, num_anchors: int, num_candidates: int,
@@ -107,8 +168,10 @@ def der_loss(logits_stored: torch.Tensor, stored_response: torch.Tensor, mask: t
     """L_DER of METHOD.md §6 per memory sample (B,).
 
     logits_stored o_θ(x) (B, M): the policy's logits at the M stored anchors; stored_response
-    u_x (B, M): the stored response at the same anchors (code: the retrieved scores over the
-    <= 256 stored anchors); mask (B, M) True for real stored dimensions (padding False).
+    u_x (B, M): the stored response at the same anchors (ours, as dark-experience replay: the
+    policy's own logits when the sample entered the memory; the code: the retrieved scores over
+    the <= 256 stored anchors); mask (B, M) True for real stored dimensions (padding False).
+    A policy that reproduces u_x (up to a constant shift) has L = 0.
       p = softmax(u_x / eps_d), q = softmax(o_θ / eps_d), both over the masked dimensions
       L = KL(p || q) = sum_i p_i (log p_i - log q_i)
     A row with no stored dimension has loss 0; leave it out of a mean with `mask.any(1)`.

@@ -36,6 +36,7 @@ from r2lpl.model import samples as samples_lib
 from r2lpl.model import schedule
 
 SOURCES = ("new", "memory", "expert")  # sample_losses.source values: D_r, M_r, D_E^r
+DER_TARGETS = ("logits", "scores")  # u_x: the policy's stored logits (DER) | the retrieved scores (code)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +60,13 @@ class LPLConfig:
     num_negatives: int = 128  # ... of which at least this many (<= C/2) are random anchors (ours, losses.candidate_subset)
     eps: float = 1.0  # softmax temperature of q^θ in L_AS
     lambda_kl: float = 0.1  # λ_KL in L_AS (paper)
+    # deviations from METHOD.md §3/§6 (ours; README "rules of the rounds")
+    positive_margin: float | None = 0.05  # [score units] positives of L_AS: y >= y* - margin; None: every y > 0 (METHOD.md)
+    teacher_target: str = "soft"  # L_AS's first term: "soft" CE over the positives | "argmax" -log q^θ_{i*} (METHOD.md)
+    label_smoothing: float = 0.1  # share of the soft target spread evenly over the positives (code: 0.1-0.2)
+    der_target: str = "logits"  # u_x of L_DER: "logits" the policy's own at memory entry (DER) | "scores" (code)
+    holdout_fraction: float = 0.1  # share of the round's scenarios kept out of D_r (held-out top-1); 0: none
+    diagnostics_samples: int = 256  # samples per set the round diagnostics evaluate (model.diagnostics)
     # variants (METHOD.md §7)
     use_memory: bool = True  # both M_r terms (replay L_AS and DER); off: no memory
     use_der: bool = True  # the λ_DER term; off: replay without DER
@@ -71,7 +79,7 @@ class LPLConfig:
     torch_threads: int = 1  # intra-op threads while training (see model.train.TrainConfig)
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "num_candidates", "torch_threads", "expert_cap"):
+        for name in ("epochs", "batch_size", "num_candidates", "torch_threads", "expert_cap", "diagnostics_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"lpl config: {name} must be at least 1, got {getattr(self, name)}")
         for name in ("memory_batch_size", "max_steps"):
@@ -84,6 +92,16 @@ class LPLConfig:
             raise ValueError(f"lpl config: num_negatives must be >= 0, got {self.num_negatives}")
         if self.eps <= 0 or self.eps_d <= 0:
             raise ValueError(f"lpl config: eps and eps_d must be > 0, got {self.eps}, {self.eps_d}")
+        if self.positive_margin is not None and self.positive_margin < 0:
+            raise ValueError(f"lpl config: positive_margin must be >= 0 (or null), got {self.positive_margin}")
+        if self.teacher_target not in losses.TEACHER_TARGETS:
+            raise ValueError(f"lpl config: teacher_target {self.teacher_target!r}: choose one of "
+                             f"{losses.TEACHER_TARGETS}")
+        if self.der_target not in DER_TARGETS:
+            raise ValueError(f"lpl config: der_target {self.der_target!r}: choose one of {DER_TARGETS}")
+        for name in ("label_smoothing", "holdout_fraction"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"lpl config: {name} must be in [0, 1), got {getattr(self, name)}")
 
     @property
     def memory_batch(self) -> int:
@@ -123,7 +141,8 @@ VARIANTS: dict[str, dict] = {
 @dataclasses.dataclass(frozen=True)
 class StoredResponse:
     """u_x of each memory sample (METHOD.md §6): (S, W) anchor ids (-1 padded) and the response
-    values at them (code: the retrieved scores over the <= 256 stored anchors)."""
+    values at them: the policy's logits when the sample entered the memory (``der_target``
+    "logits", `policy_response`), or the retrieved scores over the <= 256 stored anchors (code)."""
 
     anchor_ids: np.ndarray
     values: np.ndarray
@@ -365,7 +384,8 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
             feats = rows.feats.take(idx)
             logits = model(feats, cand)  # (B, C)
             loss_as, teacher = losses.anchor_score_loss(logits, y, torch.ones_like(cand, dtype=torch.bool),
-                                                        cfg.eps, cfg.lambda_kl)
+                                                        cfg.eps, cfg.lambda_kl, cfg.positive_margin,
+                                                        cfg.teacher_target, cfg.label_smoothing)
             valid = teacher >= 0
             b = len(main)
             is_new = torch.from_numpy(main < n)

@@ -139,6 +139,12 @@ class LPLConfig(_Section):
     num_negatives: int = pydantic.Field(128, ge=0)  # random anchors reserved in C(s)
     eps: float = pydantic.Field(1.0, gt=0.0)
     lambda_kl: float = pydantic.Field(0.1, ge=0.0)
+    positive_margin: Optional[float] = pydantic.Field(0.05, ge=0.0)  # positives: y >= y* - margin; None: y > 0
+    teacher_target: Literal["soft", "argmax"] = "soft"  # soft CE over the positives | -log q_{i*} (METHOD.md)
+    label_smoothing: float = pydantic.Field(0.1, ge=0.0, lt=1.0)  # of the soft target, over the positives
+    der_target: Literal["logits", "scores"] = "logits"  # DER's u_x: the policy's logits | retrieved scores (code)
+    holdout_fraction: float = pydantic.Field(0.1, ge=0.0, lt=1.0)  # scenarios kept out of D_r (diagnostics)
+    diagnostics_samples: int = pydantic.Field(256, ge=1)  # samples per round-diagnostics set
     use_memory: bool = True
     use_der: bool = True
     use_expert_mix: bool = True
@@ -246,6 +252,7 @@ class RetrieveConfig(_Section):
     near_gate_margin: float = 0.05
     near_gate_min: float = 0.75
     top_k: int = pydantic.Field(256, ge=1)
+    min_best_score: Optional[float] = 0.15  # drop frames with y* <= this (code); None: keep all
     road_num_nearest: int = pydantic.Field(128, ge=1)
     road_temperature_m: float = 1.0
 

@@ -171,8 +171,9 @@ TARGETS = _schema("targets", "One row per mined frame after retrieval: the R² t
     _f("deviation_progress_m", pa.float64(), "Progress along the route minus the log's [m] (negative: behind)."),
     _f("num_candidates", pa.int32(), "Route-compatible anchors scored (<= 1024, METHOD.md §5.2)."),
     _f("num_valid", pa.int32(), "Candidates with Q > 0 (METHOD.md §5.3)."),
-    _f("discarded", pa.bool_(), "True when no candidate is valid: unrecoverable, kept here only to be counted."),
-    _f("discard_reason", pa.string(), "Why it was discarded: no_valid_anchor | no_expert_future; NULL if kept.", True),
+    _f("discarded", pa.bool_(), "True when the frame gives no target (discard_reason): kept here only to be counted."),
+    _f("discard_reason", pa.string(), "Why it was discarded: no_valid_anchor | no_expert_future | low_best_score "
+       "(y* <= retrieve.min_best_score, the code's frame filter); NULL if kept.", True),
     _f("mode", pa.string(), "Retrieval mode: r2 (METHOD.md §5) | road (RoaD-style: the log re-anchored)."),
     *_targets(),
     _f("best_q", pa.float64(), "Q of the teacher (the best target anchor); NULL in road mode or when discarded.", True),
@@ -194,6 +195,9 @@ MEMORY = _schema("memory", "One row per sample kept in the replay memory M_{r+1}
     *_reasons(),
     _f("state_class", pa.string(), "Deviation class near | recoverable | far."),
     *_targets(),
+    _f("response_logits", pa.list_(pa.float32()),
+       "The policy's logits o_θ(x) at target_ids (same order) when the sample entered the memory: DER's stored "
+       "response u_x (METHOD.md §6, lpl.der_target 'logits'); NULL when none was recorded (then no DER term).", True),
     _f("difficulty", pa.float64(),
        "h(x): mean L_AS seen in this round's training; for an old sample not revisited, its stored priority "
        "(METHOD.md §6; tasks.memory.MemoryConfig.carry_over)."),
@@ -211,6 +215,42 @@ SAMPLE_LOSSES = _schema("sample_losses", "One row per sample per training epoch 
        "(a memory sample may be replayed more than once an epoch)."),
     _f("loss_der", pa.float64(), "L_DER of the sample (mean over the epoch's visits); NULL for non-memory "
        "samples or with DER off.", True),
+])
+
+RESPONSES = _schema("responses", "One row per new sample D_r of round r: the trained policy's response at its "
+                    "stored anchors, what the memory stores as DER's u_x (METHOD.md §6).", [
+    _f("sample_id", pa.string(), "Sample id '<run>/<round>/<scenario_id>/<step>' (targets.sample_id)."),
+    _f("target_ids", pa.list_(pa.int32()), "The sample's stored anchor ids (targets.target_ids)."),
+    _f("response_logits", pa.list_(pa.float32()), "Logits o_θ(x) of the round's trained policy at target_ids."),
+])
+
+
+def _before_after(name: str, what: str, unit: str = "") -> list[pa.Field]:
+    return [_f(f"{name}_{when}", pa.float64(), f"{what} {label}{unit}; NULL without such samples.", True)
+            for when, label in (("before", "of pi_{r-1}, before this round's training"),
+                                ("after", "of pi_r, after it"))]
+
+
+TRAIN_DIAGNOSTICS = _schema("train_diagnostics", "One row per round r's training: what shows a collapse coming "
+                            "(model.diagnostics; the round_diagnostics view adds the targets' figures).", [
+    _f("num_new", pa.int64(), "Retrieved samples of the round (D_r before the hold-out)."),
+    _f("num_trained", pa.int64(), "Of them, the samples trained on (not held out)."),
+    _f("num_held_out", pa.int64(), "Samples of the held-out scenarios (lpl.holdout_fraction)."),
+    _f("held_out_scenarios", pa.int64(), "Scenarios held out of the round's training."),
+    _f("q_y_entropy", pa.float64(), "Mean entropy of q^Y over the positives of the trained samples [nats] "
+       "(log |P| is uniform).", True),
+    _f("median_positives", pa.float64(), "Median positives |P| per trained sample (lpl.positive_margin).", True),
+    _f("der_target_entropy", pa.float64(), "Mean entropy of the DER targets softmax(u_x / eps_d) of the memory "
+       "replayed this round [nats]; NULL without memory or DER.", True),
+    _f("stored_response_entropy", pa.float64(), "The same for the responses the new samples take into the memory "
+       "(the next round's DER targets) [nats].", True),
+    _f("positive_margin", pa.float64(), "lpl.positive_margin (NULL: every y > 0 is a positive).", True),
+    _f("teacher_target", pa.string(), "lpl.teacher_target: soft | argmax."),
+    _f("der_target", pa.string(), "lpl.der_target: logits | scores."),
+    *_before_after("expert_top1", "Top-1 over all K on expert-state samples (argmax has y*)"),
+    *_before_after("expert_pick_distance_m", "Mean distance of the argmax anchor from the expert future", " [m]"),
+    *_before_after("train_top1", "Top-1 on the retrieved frames trained on"),
+    *_before_after("held_out_top1", "Top-1 on the retrieved frames of the held-out scenarios"),
 ])
 
 BACKWARD_TRANSFER = _schema(
@@ -232,12 +272,12 @@ BACKWARD_TRANSFER = _schema(
 SCHEMAS: dict[str, pa.Schema] = {
     "metrics": METRICS, "scores": SCORES, "rollout_steps": ROLLOUT_STEPS, "rollout_events": ROLLOUT_EVENTS,
     "mined_frames": MINED_FRAMES, "targets": TARGETS, "memory": MEMORY, "sample_losses": SAMPLE_LOSSES,
-    "backward_transfer": BACKWARD_TRANSFER,
+    "backward_transfer": BACKWARD_TRANSFER, "responses": RESPONSES, "train_diagnostics": TRAIN_DIAGNOSTICS,
 }
 # The stage folder each table is written under (the views glob every stage folder; this is the convention).
 STAGE_OF = {"metrics": "evaluate", "scores": "evaluate", "rollout_steps": "rollout", "rollout_events": "rollout",
             "mined_frames": "mine", "targets": "retrieve", "memory": "memory", "sample_losses": "train",
-            "backward_transfer": "evaluate"}
+            "backward_transfer": "evaluate", "responses": "train", "train_diagnostics": "train"}
 
 
 class SchemaError(ValueError):

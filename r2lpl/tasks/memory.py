@@ -25,8 +25,11 @@ What we do where METHOD.md leaves room (each also said where it happens):
 - Inside a bucket: highest priority first, ties by pool order (memory before new, each in
   its stored order). The remainder of an even split goes one slot each to the buckets whose
   sample after the even share has the highest priority (the best samples it can add).
-- The stored response u_x is the sample's retrieved scores over its stored anchors (code),
-  i.e. the memory row's target_ids / target_scores.
+- The stored response u_x (DER, METHOD.md §6 "ours") is the policy's own logits at the
+  sample's stored anchors when it enters the memory: the train stage's ``responses`` of the
+  round's trained policy, kept unchanged while the sample stays (``response_logits``; NULL
+  when none was recorded: no DER term for it). ``memory_response(table, "scores")`` gives the
+  code's alternative, the retrieved scores (target_ids / target_scores), for the ablation.
 
 The thin stage `memory_update_task` (bottom) reads the previous memory, the round's targets
 and the train stage's sample losses, and writes ``memory/memory.parquet`` (the ``memory``
@@ -216,12 +219,15 @@ _CARRIED = ("sample_id", "scenario_id", "scenario_type", "step", "reasons", "sta
 
 def update_memory(previous: tuple[pa.Table, samples_lib.SampleSet] | None,
                   new: tuple[pa.Table, samples_lib.SampleSet], difficulty: Mapping[str, float], round_: int,
-                  cfg: MemoryConfig = MemoryConfig(), samples_path: str | None = None
+                  cfg: MemoryConfig = MemoryConfig(), samples_path: str | None = None,
+                  responses: Mapping[str, Sequence[float]] | None = None
                   ) -> tuple[pa.Table, samples_lib.SampleSet]:
     """METHOD.md §6 memory update: M_{r+1} from M_r = ``previous`` (memory table, its SampleSet:
     table row i <-> sample row sample_index) and D_r = ``new`` (targets rows with the columns
     of _CARRIED, row i <-> sample row i; discarded frames already left out), given the h(x)
-    measured in round ``round_``'s training (``difficulty`` by sample id).
+    measured in round ``round_``'s training (``difficulty`` by sample id) and the trained
+    policy's logits at each new sample's target_ids (``responses`` by sample id: DER's stored
+    response; an old row keeps the one it entered with).
 
     Returns (the ``memory`` table, schema order, row i <-> row i of the memory SampleSet, with
     sample_path = ``samples_path`` and sample_index = i; the memory SampleSet), highest
@@ -243,7 +249,9 @@ def update_memory(previous: tuple[pa.Table, samples_lib.SampleSet] | None,
         old_rows = keep
         parts.append(old_samples.take(np.array([r["sample_index"] for r in keep], np.int64)))
     parts.append(new_samples)
-    pool_rows = old_rows + [dict(r, source_round=int(round_), difficulty=np.nan, priority=np.nan)
+    responses = responses or {}
+    pool_rows = old_rows + [dict(r, source_round=int(round_), difficulty=np.nan, priority=np.nan,
+                                 response_logits=_response_of(r, responses.get(r["sample_id"])))
                             for r in new_rows]
     pool_samples = samples_lib.SampleSet.concat(parts)
     is_new = np.r_[np.zeros(len(old_rows), bool), np.ones(len(new_rows), bool)]
@@ -264,6 +272,7 @@ def update_memory(previous: tuple[pa.Table, samples_lib.SampleSet] | None,
         r = pool_rows[i]
         out_rows.append({
             **{k: r[k] for k in _CARRIED}, "source_round": int(r["source_round"]),
+            "response_logits": r.get("response_logits"),
             "sample_path": samples_path, "sample_index": j, "primary_reason": primary_reason(r["reasons"] or []),
             "difficulty": float(h[i]), "revisited": bool(np.isfinite(measured[i])), "utility": float(u[i]),
             "priority": float(rho[i]), "bucket": buckets[i]})
@@ -272,19 +281,50 @@ def update_memory(previous: tuple[pa.Table, samples_lib.SampleSet] | None,
     return schemas.conform("memory", table), pool_samples.take(kept)
 
 
-def memory_response(table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
-    """u_x of each memory row (the code's stored response: its retrieved target ids and scores)
-    as (S, W) int64 ids -1 padded and float32 values, rows ordered by sample_index."""
+def _response_of(row: Mapping, logits: Sequence[float] | None) -> list[float] | None:
+    """The stored logits of a new row, checked to lie over its target_ids."""
+    if logits is None:
+        return None
+    if len(logits) != len(row["target_ids"]):
+        raise ValueError(f"memory update: sample {row['sample_id']}: {len(logits)} response logits for "
+                         f"{len(row['target_ids'])} target anchors (responses and targets disagree)")
+    return [float(v) for v in logits]
+
+
+def memory_response(table: pa.Table, der_target: str = "logits") -> tuple[np.ndarray, np.ndarray]:
+    """u_x of each memory row as (S, W) int64 ids -1 padded and float32 values, rows ordered by
+    sample_index: ``der_target`` "logits" the stored policy logits at target_ids (a row without
+    them gets no stored dimension: ids all -1, so no DER term), "scores" the retrieved scores
+    (the code's stored response)."""
+    if der_target not in ("logits", "scores"):
+        raise ValueError(f"memory response: der_target {der_target!r}: choose logits or scores")
     order = np.argsort(np.asarray(table.column("sample_index").to_numpy(zero_copy_only=False)), kind="stable")
     ids = table.column("target_ids").to_pylist()
-    scores = table.column("target_scores").to_pylist()
+    if der_target == "scores":
+        values = table.column("target_scores").to_pylist()
+    else:
+        values = (table.column("response_logits").to_pylist() if "response_logits" in table.column_names
+                  else [None] * len(ids))
     width = max([len(x) for x in ids] + [1])
     out_ids = np.full((len(ids), width), -1, np.int64)
     out_val = np.zeros((len(ids), width), np.float32)
     for row, i in enumerate(order.tolist()):
+        if values[i] is None:
+            continue
         out_ids[row, :len(ids[i])] = ids[i]
-        out_val[row, :len(scores[i])] = scores[i]
+        out_val[row, :len(values[i])] = values[i]
     return out_ids, out_val
+
+
+def measured_responses(root: str, train: common.StageResult) -> dict[str, list[float]]:
+    """The trained policy's logits at each new sample's target_ids, by sample id (the train
+    stage's ``responses``; empty when it wrote none: a round that did not train)."""
+    st, _ = common.open_store(str(root))
+    refs = [f for f in train.files if posixpath.basename(f.rel_path) == "responses.parquet"]
+    if not refs:
+        return {}
+    t = pq.read_table(st.abspath(refs[0].rel_path), columns=["sample_id", "response_logits"])
+    return dict(zip(t.column("sample_id").to_pylist(), t.column("response_logits").to_pylist()))
 
 
 # ============================================================================= the stage
@@ -404,7 +444,8 @@ def update_memory_stage(root: str, run: str, round_: int, previous: common.Stage
     cfg = memory_config(cfg_section)
     prev_files = list(memory_refs(previous)) if previous is not None else []
     target_files = [f for res in targets for f in res.files]
-    loss_files = [f for f in train.files if _LOSSES_FILE.match(posixpath.basename(f.rel_path))]
+    loss_files = [f for f in train.files if _LOSSES_FILE.match(posixpath.basename(f.rel_path))
+                  or posixpath.basename(f.rel_path) == "responses.parquet"]
     inputs = [f.sha256 for f in (*prev_files, *target_files, *loss_files)]
 
     def compute(key: str) -> list[common.ArtifactRef]:
@@ -419,7 +460,8 @@ def update_memory_stage(root: str, run: str, round_: int, previous: common.Stage
         rel_table = st.artifact_path(run, round_, STAGE, "memory")
         rel_npz = st.artifact_path(run, round_, STAGE, "samples", ext="npz")
         table, mem_samples = update_memory(prev, (new_table, new_samples), measured_difficulty(root, train),
-                                           round_, cfg, samples_path=rel_npz)
+                                           round_, cfg, samples_path=rel_npz,
+                                           responses=measured_responses(root, train))
         mem_samples.save(st.abspath(rel_npz))  # atomic
         out = [common.register(cat, run=run, round_=round_, stage=STAGE, shard=None, name="samples",
                                file=common.file_of(st, rel_npz, mem_samples.size), key=key, fmt="npz"),

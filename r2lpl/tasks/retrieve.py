@@ -40,7 +40,8 @@ from r2lpl.sim import types
 MODES = ("r2", "road")
 NO_VALID_ANCHOR = "no_valid_anchor"  # every preselected anchor has Q = 0
 NO_EXPERT_FUTURE = "no_expert_future"  # RoaD mode: the log has no future at this step
-UNRECOVERABLE_REASONS = (NO_VALID_ANCHOR, NO_EXPERT_FUTURE)
+LOW_BEST_SCORE = "low_best_score"  # y* <= min_best_score: the code's frame filter
+UNRECOVERABLE_REASONS = (NO_VALID_ANCHOR, NO_EXPERT_FUTURE, LOW_BEST_SCORE)
 CONTROLLERS = ("lqr", "lqr-batch", "none")
 SCORE_HORIZON_STEPS = 40  # 4 s of logged futures at 0.1 s are needed beyond "now"
 _MID_POSE = anchors_lib.ANCHOR_STEPS // 2 - 1  # pose at 2.0 s: the anchor's mid point
@@ -94,6 +95,7 @@ class RetrievalConfig:
     near_gate_min: float = 0.75  # ... and at least this stay positive
     # 6. stored target
     top_k: int = 256
+    min_best_score: float | None = 0.15  # drop a frame whose y* <= this (code; METHOD.md §5.6); None: keep all
     # RoaD mode (ours): the pretraining "distance" kernel (model.targets.TargetConfig defaults)
     road_num_nearest: int = 128
     road_temperature_m: float = 1.0  # [m] y = exp(-d / T), d the mean position error
@@ -183,6 +185,7 @@ class Unrecoverable:
     recoverability: RecoverabilityClass
     deviation: Deviation
     num_preselected: int
+    best_score: float | None = None  # y* of a frame the score filter dropped (LOW_BEST_SCORE)
 
 
 Outcome = Union[RetrievedTarget, Unrecoverable]
@@ -403,6 +406,11 @@ def target_scores(q: np.ndarray, c_ref: np.ndarray, c_e: np.ndarray, cls: Recove
     return y, relaxed
 
 
+def keeps_frame(best_score: float, cfg: RetrievalConfig = RetrievalConfig()) -> bool:
+    """METHOD.md §5.6 (code): a frame stays only if its best score y* > min_best_score (None: always)."""
+    return cfg.min_best_score is None or best_score > cfg.min_best_score
+
+
 def top_positive(ids: np.ndarray, y: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """METHOD.md §5 step 6: the (<= k) positive anchors' ids and scores, best first (ties by id)."""
     pos = np.flatnonzero(y > 0)
@@ -453,6 +461,9 @@ def retrieve_target(scene: SceneState, library: anchors_lib.AnchorLibrary,
     y, relaxed = target_scores(q, c_ref, c_e, cls, cfg)
     top_ids, top_y = top_positive(ids, y, cfg.top_k)
     clock.lap("signals")
+    if not keeps_frame(float(top_y[0]), cfg):
+        return Unrecoverable(LOW_BEST_SCORE, f"best score y* = {top_y[0]:.3f} <= {cfg.min_best_score}", cls, dev,
+                             len(ids), float(top_y[0]))
     best_q = float(q[np.searchsorted(ids, top_ids[0])])
     return RetrievedTarget(top_ids, top_y, float(top_y[0]), best_q, cls, dev, len(ids), int(valid.sum()), relaxed)
 

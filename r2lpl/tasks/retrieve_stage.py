@@ -210,7 +210,7 @@ def _target_row(f: dict, scene: retrieve_lib.SceneState, out: retrieve_lib.Outco
         "discarded": not kept, "discard_reason": None if kept else out.reason, "mode": cfg.mode,
         "target_ids": out.anchor_ids.tolist() if kept else [],
         "target_scores": out.scores.tolist() if kept else [],
-        "best_score": float(out.best_score) if kept else None,
+        "best_score": float(out.best_score) if out.best_score is not None else None,
         "best_q": nan_none(out.best_q) if kept else None,
         "policy_anchor_index": policy_anchor if policy_anchor >= 0 else None,
         "failure_step": f["failure_step"], "steps_to_failure": f["steps_to_failure"],

@@ -8,7 +8,16 @@ expert mix is drawn from; train; write
 - ``<run>/round=<r>/train/checkpoint.pt`` (model.checkpoint format; meta: the LPL config, the
   round's figures and loss history), and
 - ``<run>/round=<r>/train/sample_losses.parquet`` (the ``sample_losses`` table: L_AS per sample
-  per epoch, what the memory stage's h(x) averages).
+  per epoch, what the memory stage's h(x) averages),
+- ``<run>/round=<r>/train/responses.parquet`` (the ``responses`` table: the trained policy's
+  logits at every new sample's stored anchors, DER's u_x when the memory stage takes it in), and
+- ``<run>/round=<r>/train/train_diagnostics.parquet`` (one row: the round diagnostics the
+  policy before and after training gives, model.diagnostics; the catalog view
+  ``round_diagnostics`` joins it with the round's targets).
+
+A deterministic share of the round's scenarios (``holdout_fraction``, salted by the round) is
+kept out of D_r: top-1 on their retrieved frames tells a correction that generalises from one
+that is memorised. They still enter the memory.
 
 Sample ids: new samples `memory.sample_id` (run, round, scenario, step); memory samples the id
 stored in the memory table; expert samples `memory.expert_sample_id`. Round r's training
@@ -89,13 +98,14 @@ def train_policy(root: str, run: str, round_: int, checkpoint: common.ArtifactRe
 
     def compute(key: str) -> list[common.ArtifactRef]:
         model, library, meta = checkpoint_lib.load_checkpoint(st.abspath(checkpoint.rel_path))
-        new = _load_samples(st, targets)
+        round_new = _load_samples(st, targets)
+        new, held_out = split_held_out(round_new, cfg, round_)
         new_ids = ([] if new is None else [memory_task.sample_id(run, round_, s, t)
                                            for s, t in zip(new.scenario_id.tolist(), new.step.tolist())])
         mem_samples, response, memory_ids = None, None, []
         if memory is not None and cfg.replay_on:
             table, mem_samples = memory_task.load_memory(root, memory)
-            response = lpl.StoredResponse(*memory_task.memory_response(table))
+            response = lpl.StoredResponse(*memory_task.memory_response(table, cfg.der_target))
             memory_ids = table.column("sample_id").to_pylist()
         expert_set = _load_samples(st, [expert]) if expert is not None else None
         expert_ids = ([] if expert_set is None else
@@ -107,6 +117,8 @@ def train_policy(root: str, run: str, round_: int, checkpoint: common.ArtifactRe
                                  f"checkpoint {checkpoint.rel_path} was trained with {library.id}")
         if not cfg.expert_only and (new is None or not new.has_positive.any()):
             return _unchanged(st, cat, key, run, round_, checkpoint, model, library, cfg)
+        diag_sets = {"expert": expert_set, "train": new, "held_out": held_out}
+        before = evaluate_sets(model, diag_sets, cfg)
         steps = common.progress(0, "steps")
 
         def on_step(info: dict) -> None:
@@ -129,10 +141,13 @@ def train_policy(root: str, run: str, round_: int, checkpoint: common.ArtifactRe
         checkpoint_lib.save_checkpoint(st.abspath(rel_ck), model, library, out_meta)  # atomic
         rel_losses = st.artifact_path(run, round_, STAGE, "sample_losses")
         losses_table = sample_losses_table(result, new_ids, memory_ids, expert_ids)
-        return [common.register(cat, run=run, round_=round_, stage=STAGE, shard=None, name="checkpoint",
+        diag = diagnostics_row(before, evaluate_sets(model, diag_sets, cfg), round_new, new, held_out, response, cfg)
+        refs = [common.register(cat, run=run, round_=round_, stage=STAGE, shard=None, name="checkpoint",
                                 file=common.file_of(st, rel_ck), key=key, fmt="pt"),
                 common.register(cat, run=run, round_=round_, stage=STAGE, shard=None, name="sample_losses",
                                 file=st.write_parquet(rel_losses, losses_table), key=key)]
+        refs += _write_round_tables(st, cat, key, run, round_, model, round_new, diag, cfg)
+        return sorted(refs, key=lambda r: r.rel_path)  # the order a cached result lists them in
 
     return common.run_stage(root, run=run, round_=round_, stage=STAGE, section=section, inputs=inputs,
                             compute=compute)
@@ -155,6 +170,96 @@ def _unchanged(st, cat, key: str, run: str, round_: int, parent: common.Artifact
                             file=common.file_of(st, rel_ck), key=key, fmt="pt"),
             common.register(cat, run=run, round_=round_, stage=STAGE, shard=None, name="sample_losses",
                             file=st.write_parquet(rel_losses, schemas.empty("sample_losses")), key=key)]
+
+
+# ----------------------------------------------------------------------------- round diagnostics
+
+
+def split_held_out(round_new, cfg, round_: int):
+    """(D_r to train on, the held-out samples or None): the samples of a deterministic
+    ``holdout_fraction`` of the round's scenarios (`diagnostics.held_out_scenarios`, salted by
+    the round, so every run of one round holds out the same scenarios). When that would leave
+    nothing to learn, nothing is held out."""
+    from r2lpl.model import diagnostics
+
+    if round_new is None or cfg.expert_only:
+        return round_new, None
+    held = diagnostics.held_out_scenarios(round_new.scenario_id, cfg.holdout_fraction, f"round={int(round_)}")
+    if not held.any() or not (round_new.has_positive & ~held).any():
+        return round_new, None
+    return round_new.take(~held), round_new.take(held)
+
+
+def _diagnostic_subset(sample_set, cfg):
+    """At most cfg.diagnostics_samples rows with a positive, the first of a seeded permutation."""
+    if sample_set is None:
+        return None
+    pool = np.flatnonzero(sample_set.has_positive)
+    pick = np.random.default_rng(cfg.seed + 104729).permutation(len(pool))[:cfg.diagnostics_samples]
+    return sample_set.take(np.sort(pool[pick]))
+
+
+def evaluate_sets(model, sets: Mapping, cfg) -> dict[str, tuple]:
+    """name -> (top-1, pick distance [m]) of the policy on each sample set (None: no set)."""
+    from r2lpl.model import diagnostics
+
+    out = {}
+    for name, sample_set in sets.items():
+        sub = _diagnostic_subset(sample_set, cfg)
+        out[name] = diagnostics.top1_and_pick_distance(model, sub) if sub is not None else (None, None)
+    return out
+
+
+def diagnostics_row(before: Mapping, after: Mapping, round_new, new, held_out, memory_response, cfg) -> dict:
+    """The ``train_diagnostics`` row of a round (without the path columns)."""
+    from r2lpl.model import diagnostics
+
+    entropy, positives = (diagnostics.mean_target_entropy(new, cfg.positive_margin) if new is not None
+                          else (None, None))
+    der_h = (diagnostics.mean_response_entropy(memory_response.anchor_ids, memory_response.values, cfg.eps_d)
+             if memory_response is not None and cfg.der_on else None)
+    row = {"num_new": 0 if round_new is None else int(round_new.size),
+           "num_trained": 0 if new is None else int(new.size),
+           "num_held_out": 0 if held_out is None else int(held_out.size),
+           "held_out_scenarios": 0 if held_out is None else len(set(held_out.scenario_id.tolist())),
+           "q_y_entropy": entropy, "median_positives": positives, "der_target_entropy": der_h,
+           "positive_margin": cfg.positive_margin, "teacher_target": cfg.teacher_target,
+           "der_target": cfg.der_target}
+    for name, prefix in (("expert", "expert"), ("train", "train"), ("held_out", "held_out")):
+        for when, figures in (("before", before), ("after", after)):
+            top1, dist = figures.get(name, (None, None))
+            row[f"{prefix}_top1_{when}"] = top1
+            if name == "expert":
+                row[f"{prefix}_pick_distance_m_{when}"] = dist
+    return row
+
+
+def _write_round_tables(st, cat, key: str, run: str, round_: int, model, round_new, diag: dict, cfg
+                        ) -> list[common.ArtifactRef]:
+    """The ``responses`` (the trained policy's logits at every new sample's stored anchors) and
+    ``train_diagnostics`` files of the round; the latter with the entropy of the DER targets
+    the new samples will carry in the memory (their logits, or their scores with der_target
+    "scores")."""
+    from r2lpl.model import diagnostics
+
+    ids, logits = (diagnostics.policy_response(model, round_new) if round_new is not None
+                   else (np.zeros((0, 1), np.int64), np.zeros((0, 1), np.float32)))
+    sample_ids = ([] if round_new is None else [memory_task.sample_id(run, round_, s, t) for s, t in
+                                                zip(round_new.scenario_id.tolist(), round_new.step.tolist())])
+    keep = ids >= 0
+    responses = pa.table({"sample_id": pa.array(sample_ids, pa.string()),
+                          "target_ids": [r[k].tolist() for r, k in zip(ids, keep)],
+                          "response_logits": [r[k].tolist() for r, k in zip(logits, keep)]})
+    stored = logits if cfg.der_target == "logits" or round_new is None else round_new.target_scores
+    diag = {**diag, "stored_response_entropy": diagnostics.mean_response_entropy(ids, stored, cfg.eps_d)}
+    out = []
+    for name, table in (("responses", schemas.conform("responses", responses)),
+                        ("train_diagnostics", schemas.conform("train_diagnostics", pa.Table.from_pylist(
+                            [diag], schema=schemas.SCHEMAS["train_diagnostics"])))):
+        rel = st.artifact_path(run, round_, STAGE, name)
+        out.append(common.register(cat, run=run, round_=round_, stage=STAGE, shard=None, name=name,
+                                   file=st.write_parquet(rel, table), key=key))
+    return out
 
 
 def samples_of(results: Sequence[common.StageResult]) -> list[common.ArtifactRef]:

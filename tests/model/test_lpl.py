@@ -69,7 +69,11 @@ def test_the_objective_weights_the_four_terms_as_method_6() -> None:
                                 lambda_rep=0.5, lambda_der=1.0, lambda_e=0.0).item() == pytest.approx(2.4)
 
 
-def test_the_first_step_loss_is_the_hand_assembled_replay_objective(data) -> None:
+@pytest.mark.parametrize("loss_form", [
+    {"positive_margin": None, "teacher_target": "argmax"},  # METHOD.md §3 as written
+    {"positive_margin": 0.05, "teacher_target": "soft", "label_smoothing": 0.2},  # ours (the defaults' form)
+])
+def test_the_first_step_loss_is_the_hand_assembled_replay_objective(data, loss_form) -> None:
     """With every sample in one step, every anchor a candidate (L_AS is then order-free) and lr 0,
     step 1's loss equals E_D L_AS + λ_rep E_M L_AS + λ_DER E_M L_DER + λ_E E_DE L_AS assembled
     here from full-K logits."""
@@ -77,7 +81,7 @@ def test_the_first_step_loss_is_the_hand_assembled_replay_objective(data) -> Non
     new, mem, exp = new.take(slice(0, 4)), mem.take(slice(0, 3)), exp.take(slice(0, 2))
     model = fx.tiny_model(lib)
     cfg = lpl.LPLConfig(epochs=1, batch_size=64, lr=0.0, min_lr=0.0, num_candidates=lib.size,
-                        expert_mix_ratio=0.5, lambda_rep=0.7, lambda_der=0.3, lambda_e=0.4, eps_d=2.0)
+                        expert_mix_ratio=0.5, lambda_rep=0.7, lambda_der=0.3, lambda_e=0.4, eps_d=2.0, **loss_form)
     with torch.no_grad():
         model.eval()
 
@@ -86,7 +90,8 @@ def test_the_first_step_loss_is_the_hand_assembled_replay_objective(data) -> Non
             y = losses.dense_candidate_targets(torch.arange(lib.size).expand(s.size, -1),
                                                torch.from_numpy(s.target_ids), torch.from_numpy(s.target_scores),
                                                lib.size)
-            return losses.anchor_score_loss(z, y, torch.ones_like(y, dtype=torch.bool), 1.0, 0.1)[0].mean(), z
+            return losses.anchor_score_loss(z, y, torch.ones_like(y, dtype=torch.bool), 1.0, 0.1, cfg.positive_margin,
+                                            cfg.teacher_target, cfg.label_smoothing)[0].mean(), z
         e_new, _ = l_as(new)
         e_exp, _ = l_as(exp)
         e_mem, z_mem = l_as(mem)

@@ -154,6 +154,6 @@ def test_update_memory_pools_unique_samples_scores_them_and_keeps_the_best_per_b
 
 def test_memory_response_is_the_stored_targets_padded() -> None:
     t = pa.table({"sample_index": [1, 0], "target_ids": [[4, 5, 6], [7]], "target_scores": [[0.3, 0.2, 0.1], [0.9]]})
-    ids, val = memory.memory_response(t)
+    ids, val = memory.memory_response(t, "scores")
     assert ids.tolist() == [[7, -1, -1], [4, 5, 6]]
     np.testing.assert_allclose(val, [[0.9, 0, 0], [0.3, 0.2, 0.1]], atol=1e-7)

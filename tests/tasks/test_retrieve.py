@@ -180,7 +180,8 @@ def test_a_frame_with_no_valid_anchor_is_discarded_and_counted(road) -> None:
     ok = retrieve.retrieve_target(ok_scene, fan_library(), retrieve.RetrievalConfig())
     counts = retrieve.count_outcomes([out, ok, out])
     assert counts.mined == 3 and counts.retrieved == 1
-    assert counts.unrecoverable == {retrieve.NO_VALID_ANCHOR: 2, retrieve.NO_EXPERT_FUTURE: 0}
+    assert counts.unrecoverable == {retrieve.NO_VALID_ANCHOR: 2, retrieve.NO_EXPERT_FUTURE: 0,
+                                    retrieve.LOW_BEST_SCORE: 0}
     assert sum(counts.by_class.values()) == 1
 
 

@@ -104,9 +104,10 @@ def test_two_rounds_write_register_and_resume(inputs) -> None:
     # round 1: train (no memory yet) and the memory update
     t1 = train_task.train_task.fn(root, RUN, 1, inputs["base"], samples1, None, inputs["expert"], LPL)
     assert t1.status == "completed" and t1.stage == "train"
-    assert {posixpath_name(f.rel_path) for f in t1.files} == {"checkpoint.pt", "sample_losses.parquet"}
+    assert {posixpath_name(f.rel_path) for f in t1.files} == {"checkpoint.pt", "sample_losses.parquet",
+                                                               "responses.parquet", "train_diagnostics.parquet"}
     assert t1.file("/checkpoint.pt").rel_path == f"{RUN}/round=1/train/checkpoint.pt"
-    assert len(cat.find_artifacts(t1.key)) == 2
+    assert len(cat.find_artifacts(t1.key)) == 4
     model, _, meta = checkpoint.load_checkpoint(st.abspath(t1.file("/checkpoint.pt").rel_path))
     assert meta["stage"] == "lpl" and meta["round"] == 1 and meta["lpl_config"]["seed"] == 1
     losses = pq.read_table(st.abspath(t1.file("/sample_losses.parquet").rel_path))
