@@ -6,8 +6,9 @@
 
 with D_r the round's new (retrieved) samples, M_r the replay memory (each sample with its
 stored response u_x), D_E^r a deterministic subsample of expert-state samples (the expert
-mix), L_AS the anchor-score loss (METHOD.md §3, `losses.anchor_score_loss`) and L_DER the
-dark-experience replay term (`losses.der_loss`). Per optimiser step: a shuffled batch of the
+mix), L_AS the anchor-score loss (METHOD.md §3, `losses.anchor_score_loss`; ours by default:
+positives within ``positive_margin`` of y*, a soft teacher over them with label smoothing) and
+L_DER the dark-experience replay term (`losses.der_loss`; u_x the policy's stored logits). Per optimiser step: a shuffled batch of the
 epoch's stream D_r ∪ D_E^r (batch 24) and a memory batch of the same size drawn from M_r
 (cycling through a shuffled order, so every memory sample is replayed about equally often);
 one forward over both; AdamW, cosine decay 8e-5 → 1e-5 (code).

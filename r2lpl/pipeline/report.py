@@ -4,12 +4,15 @@ Sections, after the paper's figures and tables:
 1. round curve — the policy's score per round on each split and protocol, the expert's dashed (Fig. 4);
 2. round table — score and the five metric columns per round (Table II), and the data per round;
 3. data evolution — retrieved samples by reason, memory by reason and by source round (Fig. 7);
-4. backward transfer — the policy on the scenarios earlier rounds mined (forgetting);
-5. variants — runs sharing the run's prefix, or those given (Table IV);
-6. worst scenarios — the last policy's lowest-scoring scenarios, drawn (Fig. 5/6) when
+4. round diagnostics — the catalog view ``round_diagnostics``: teacher concentration, entropy of
+   q^Y and of the DER targets, top-1 before/after training on expert states, trained and
+   held-out retrieved frames, frames per class and discard reason (what shows a collapse coming);
+5. backward transfer — the policy on the scenarios earlier rounds mined (forgetting);
+6. variants — runs sharing the run's prefix, or those given (Table IV);
+7. worst scenarios — the last policy's lowest-scoring scenarios, drawn (Fig. 5/6) when
    `r2lpl.tasks.pictures` provides the drawings, and links to the rollouts' MCAP drives of the
    mined scenarios (open in Foxglove; relative to the page, so they work beside the store);
-7. stage timing — stage_runs of the run.
+8. stage timing — stage_runs of the run.
 
 Pictures are matplotlib PNGs inlined as base64 ``data:`` URIs; the page loads nothing else (no
 script, no external stylesheet), so it can be mailed or archived as one file.
@@ -124,6 +127,17 @@ def memory_by_reason(cat, run: str) -> list[dict]:
 def memory_by_source(cat, run: str) -> list[dict]:
     return rows(cat, "SELECT round, source_round, count(*) AS n FROM memory WHERE run = $run GROUP BY ALL ORDER BY ALL",
                 run=run)
+
+
+def round_diagnostics_rows(cat, run: str) -> list[dict]:
+    """The run's rows of the ``round_diagnostics`` view, shares and top-1 in percent."""
+    pct = ("teacher_top1_share", "teacher_top10_share", "expert_top1_before", "expert_top1_after",
+           "train_top1_before", "train_top1_after", "held_out_top1_before", "held_out_top1_after")
+    return rows(cat, "SELECT round, kept_targets, distinct_teachers, " + ", ".join(f"100 * {c} AS {c}" for c in pct)
+                + ", q_y_entropy, median_positives, der_target_entropy, stored_response_entropy, "
+                "expert_pick_distance_m_before, expert_pick_distance_m_after, kept_near, kept_recoverable, kept_far, "
+                "discarded_no_valid_anchor, discarded_low_best_score, held_out_scenarios "
+                "FROM round_diagnostics WHERE run = $run ORDER BY round", run=run)
 
 
 def backward_transfer_rows(cat, run: str) -> list[dict]:
@@ -420,6 +434,7 @@ def build_report(store: str | pathlib.Path, run: str, compare: Sequence[str] | N
         data_rows=data_per_round(cat, run),
         evolution=(png_data_uri(data_evolution_figure(retrieved, mem_reason, mem_source))
                    if retrieved or mem_reason else None),
+        diagnostics_rows=round_diagnostics_rows(cat, run),
         backward_rows=backward_transfer_rows(cat, run),
         runs=", ".join(runs), expert_nr=expert_of.get((info.rounds_set, "NR")), variant_rows=vrows,
         variant_columns=[("run", "run"), ("variant", "variant")]

@@ -63,7 +63,7 @@ _COUNTS = ", ".join(
     [f"count(*) FILTER (NOT discarded AND state_class = '{c}') AS kept_{c}" for c in schemas.STATE_CLASSES]
     + [f"count(*) FILTER (NOT discarded AND primary_reason = '{g}') AS kept_{g}" for g in schemas.REASONS]
     + [f"count(*) FILTER (discarded AND discard_reason = '{r}') AS discarded_{r}"
-       for r in ("no_valid_anchor", "no_expert_future", "low_best_score")])
+       for r in schemas.DISCARD_REASONS])
 ROUND_DIAGNOSTICS_SQL = f"""
 WITH kept AS (SELECT run, round, target_ids[1] AS teacher FROM targets WHERE NOT discarded AND len(target_ids) > 0),
      per_teacher AS (SELECT run, round, teacher, count(*) AS n FROM kept GROUP BY ALL),

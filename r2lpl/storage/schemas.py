@@ -26,6 +26,8 @@ METRIC_NAMES = (
 )
 REASONS = ("failure", "risk", "conflict")  # METHOD.md §4 event types, in primary-reason priority order
 STATE_CLASSES = ("near", "recoverable", "far")  # METHOD.md §5.1 deviation classes
+# targets.discard_reason values (tasks.retrieve.UNRECOVERABLE_REASONS; a test checks they agree)
+DISCARD_REASONS = ("no_valid_anchor", "no_expert_future", "low_best_score")
 TOP_ANCHORS = 32  # policy candidates recorded per rollout step (model.policy.PolicyOutput.top_index)
 
 

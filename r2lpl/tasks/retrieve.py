@@ -10,7 +10,8 @@ that step), `retrieve_target` reads as METHOD.md §5's steps:
 4. signals     — `normalised_rule_score` (q-bar), `reference_consistency` (c^ref),
                  `expert_consistency` (c^E);
 5. scores      — `target_scores`: class weights and the near-log gate;
-6. target      — the top 256 positive anchors as a `RetrievedTarget`.
+6. target      — the top 256 positive anchors as a `RetrievedTarget`; a frame whose best score
+                 y* <= min_best_score (code: 0.15) is `Unrecoverable` with LOW_BEST_SCORE.
 
 Mode "road" (METHOD.md §7, RoaD-style SFT) replaces 2-6 by `road_target`: the logged expert
 future re-anchored at the rollout state, its nearest anchors by distance, no Q filter.

@@ -109,3 +109,63 @@ def test_a_subset_full_of_positives_keeps_room_for_random_negatives() -> None:
     assert set(half[0, :128].tolist()) == set(ids[0, :128].tolist())
     whole = losses.candidate_subset(ids[:, :8], 8 * 4, 64, torch.Generator().manual_seed(0), scores[:, :8], 128)
     assert sorted(whole[0].tolist()) == list(range(32))
+
+
+# ----------------------------------------------------------------------------- margin and soft teacher
+
+
+def test_the_margin_keeps_exactly_the_anchors_within_it_of_the_best() -> None:
+    y = torch.tensor([[0.90, 0.86, 0.85, 0.849, 0.0, 0.5], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    mask[0, 1] = False  # padding never counts, whatever its score
+    pos = losses.loss_positives(y, mask, positive_margin=0.05)
+    assert pos[0].tolist() == [True, False, True, False, False, False]  # 0.85 >= 0.90 - 0.05 > 0.849
+    assert not pos[1].any()
+    assert losses.loss_positives(y, mask, None)[0].tolist() == [True, False, True, True, False, True]
+
+
+def test_tied_positives_get_equal_target_mass_and_the_smoothing_is_spread_over_them() -> None:
+    y = torch.tensor([[0.8, 0.8, 0.4, 0.0]], dtype=torch.float64)
+    pos = losses.loss_positives(y, torch.ones(1, 4, dtype=torch.bool), None)
+    t = losses.positive_target(y, pos, label_smoothing=0.1)
+    # (1 - 0.1) * [0.4, 0.4, 0.2] + 0.1 / 3
+    assert t[0].tolist() == pytest.approx([0.9 * 0.4 + 0.1 / 3, 0.9 * 0.4 + 0.1 / 3, 0.9 * 0.2 + 0.1 / 3, 0.0])
+    assert t.sum().item() == pytest.approx(1.0)
+    # a policy that prefers either tied anchor pays the same soft loss; argmax CE does not
+    z_a, z_b = torch.tensor([[3.0, 0.0, 0.0, 0.0]]), torch.tensor([[0.0, 3.0, 0.0, 0.0]])
+    mask = torch.ones(1, 4, dtype=torch.bool)
+    soft = [losses.anchor_score_loss(z, y.float(), mask, teacher_target="soft", label_smoothing=0.1)[0].item()
+            for z in (z_a, z_b)]
+    hard = [losses.anchor_score_loss(z, y.float(), mask, teacher_target="argmax")[0].item() for z in (z_a, z_b)]
+    assert soft[0] == pytest.approx(soft[1], abs=1e-6)
+    assert hard[0] < hard[1] - 1.0
+
+
+def test_the_soft_loss_matches_a_hand_computed_case() -> None:
+    # z = [1, 2, 0], y = [0.5, 0.48, 0.1], margin 0.05 -> P = {0, 1}; ls = 0.2
+    # q^Y = [0.5, 0.48] / 0.98; t = 0.8 q^Y + 0.1; CE = -sum t log q^θ; KL(q^Y || q^θ) over P
+    z = torch.tensor([[1.0, 2.0, 0.0]], dtype=torch.float64)
+    y = torch.tensor([[0.5, 0.48, 0.1]], dtype=torch.float64)
+    lse = math.log(math.e + math.e ** 2 + 1)
+    log_q = [1 - lse, 2 - lse]
+    q_y = [0.5 / 0.98, 0.48 / 0.98]
+    t = [0.8 * q + 0.1 for q in q_y]
+    expected = -sum(a * b for a, b in zip(t, log_q)) + 0.1 * sum(q * (math.log(q) - lq) for q, lq in zip(q_y, log_q))
+    loss, teacher = losses.anchor_score_loss(z, y, torch.ones(1, 3, dtype=torch.bool), 1.0, 0.1, 0.05, "soft", 0.2)
+    assert teacher.tolist() == [0]
+    assert loss.item() == pytest.approx(expected, abs=1e-9)
+
+
+def test_target_entropy_is_log_of_the_positives_when_they_tie_and_nan_without_one() -> None:
+    y = torch.tensor([[0.7, 0.7, 0.7, 0.1], [0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    h = losses.target_entropy(y, torch.ones(2, 4, dtype=torch.bool), positive_margin=0.05)
+    assert h[0].item() == pytest.approx(math.log(3))
+    assert math.isnan(h[1].item())
+
+
+def test_a_policy_that_reproduces_the_stored_logits_has_zero_der_loss() -> None:
+    u = torch.tensor([[2.0, -1.0, 0.5, 0.0]], dtype=torch.float64)  # stored logits, last dim padding
+    mask = torch.tensor([[True, True, True, False]])
+    assert losses.der_loss(u, u, mask).item() == pytest.approx(0.0, abs=1e-12)
+    assert losses.der_loss(u + 3.0, u, mask).item() == pytest.approx(0.0, abs=1e-12)  # a shift changes nothing
+    assert losses.der_loss(torch.zeros_like(u), u, mask).item() > 0.1

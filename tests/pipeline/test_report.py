@@ -79,6 +79,8 @@ def fake_run(root, run: str, variant: str, gain: float, rounds: int = 3) -> None
         write(st, cat, run, r, "retrieve", "targets",
               fake_table("targets", n, primary_reason=[REASONS[i % 3] for i in range(n)],
                          discarded=[i == 0 for i in range(n)], state_class="near"), shard="000")
+        write(st, cat, run, r, "train", "train_diagnostics",
+              fake_table("train_diagnostics", 1, expert_top1_before=0.4 - 0.1 * r, expert_top1_after=0.375 - 0.1 * r))
         m = 5 * r
         write(st, cat, run, r, "memory", "memory",
               fake_table("memory", m, primary_reason=[REASONS[i % 3] for i in range(m)],
@@ -114,6 +116,8 @@ def test_report_is_one_self_contained_page_of_catalog_numbers(fake_store, tmp_pa
     assert page.count("<td>-2.50</td>") == 3
     assert "cmp-r2-sft" in page and "r2-sft" in page and ">other<" not in page
     assert "Pictures missing" in page or "<figure>" in page
+    # round diagnostics (the round_diagnostics view): round 1's expert-state top-1 in percent, before/after
+    assert "4. Round diagnostics" in page and "<td>30.00</td><td>27.50</td>" in page
 
 
 HOSTILE_RUN = "<script>alert('run')</script>"

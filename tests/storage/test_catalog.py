@@ -331,3 +331,52 @@ def test_an_attempt_left_running_by_a_killed_process_is_abandoned_by_the_next_at
     cat.stage_started("demo", 1, "rollout", "k2", shard="1")
     assert status()[other] == "abandoned"
     assert cat.abandon_dead("demo") == []  # nothing else is dead
+
+
+def _targets_rows(teachers: list, classes: list, reasons: list, discard: list) -> pa.Table:
+    rows = []
+    for i, (t, c, g, d) in enumerate(zip(teachers, classes, reasons, discard)):
+        row = {f.name: None for f in schemas.SCHEMAS["targets"]}
+        row.update(sample_id=f"s/{i}", scenario_id=f"s{i}", scenario_type="merge", step=i, reasons=[g],
+                   primary_reason=g, state_class=c, deviation_position_m=0.0, deviation_heading_rad=0.0,
+                   deviation_speed_mps=0.0, deviation_progress_m=0.0, num_candidates=10, num_valid=0 if d else 5,
+                   discarded=d is not None, discard_reason=d, mode="r2",
+                   target_ids=[] if d else [t, 99], target_scores=[] if d else [0.9, 0.8],
+                   ego_x_m=0.0, ego_y_m=0.0, ego_heading_rad=0.0, ego_speed_mps=0.0, ego_state=[0.0] * 7,
+                   history_x_m=[], history_y_m=[], history_heading_rad=[])
+        rows.append(row)
+    return schemas.conform("targets", pa.Table.from_pylist(rows, schema=schemas.SCHEMAS["targets"]))
+
+
+def test_the_round_diagnostics_view_gives_teacher_shares_counts_and_the_train_figures(tmp_path) -> None:
+    store = store_lib.Store(tmp_path)
+    cat = catalog_lib.Catalog(tmp_path)
+    cat.init()
+    # round 1: 10 kept targets (teacher 7 six times, 3 twice, 4 and 5 once) and 2 discarded frames
+    teachers = [7] * 6 + [3] * 2 + [4, 5] + [0, 0]
+    classes = ["far"] * 7 + ["near"] * 3 + ["far", "near"]
+    reasons = ["failure"] * 5 + ["risk"] * 5 + ["risk", "conflict"]
+    discard = [None] * 10 + ["low_best_score", "no_valid_anchor"]
+    f = store.write_parquet(store.artifact_path("demo", 1, "retrieve", "targets", "0"),
+                            _targets_rows(teachers, classes, reasons, discard))
+    cat.register_artifact("demo", 1, "retrieve", "0", "targets", f, "parquet", "k1", "v0")
+    # round 2: 12 distinct teachers, one each: top-10 holds 10 / 12
+    f2 = store.write_parquet(store.artifact_path("demo", 2, "retrieve", "targets", "0"),
+                             _targets_rows(list(range(12)), ["recoverable"] * 12, ["conflict"] * 12, [None] * 12))
+    cat.register_artifact("demo", 2, "retrieve", "0", "targets", f2, "parquet", "k2", "v0")
+    diag = {f.name: None for f in schemas.SCHEMAS["train_diagnostics"]}
+    diag.update(num_new=10, num_trained=9, num_held_out=1, held_out_scenarios=1, teacher_target="soft",
+                der_target="logits", q_y_entropy=0.5, expert_top1_before=0.3, expert_top1_after=0.2)
+    f3 = store.write_parquet(store.artifact_path("demo", 1, "train", "train_diagnostics"), schemas.conform(
+        "train_diagnostics", pa.Table.from_pylist([diag], schema=schemas.SCHEMAS["train_diagnostics"])))
+    cat.register_artifact("demo", 1, "train", None, "train_diagnostics", f3, "parquet", "k3", "v0")
+    out = {r["round"]: r for r in cat.query("SELECT * FROM round_diagnostics ORDER BY round").to_pylist()}
+    r1, r2 = out[1], out[2]
+    assert r1["mined_frames"] == 12 and r1["kept_targets"] == 10 and r1["distinct_teachers"] == 4
+    assert r1["teacher_top1_share"] == pytest.approx(0.6) and r1["teacher_top10_share"] == pytest.approx(1.0)
+    assert (r1["kept_far"], r1["kept_near"], r1["kept_recoverable"]) == (7, 3, 0)
+    assert (r1["kept_failure"], r1["kept_risk"], r1["kept_conflict"]) == (5, 5, 0)
+    assert (r1["discarded_low_best_score"], r1["discarded_no_valid_anchor"], r1["discarded_no_expert_future"]) == (1, 1, 0)
+    assert r1["q_y_entropy"] == 0.5 and r1["expert_top1_before"] == 0.3 and r1["expert_top1_after"] == 0.2
+    assert r2["teacher_top1_share"] == pytest.approx(1 / 12) and r2["teacher_top10_share"] == pytest.approx(10 / 12)
+    assert r2["kept_recoverable"] == 12 and r2["num_trained"] is None  # no train file for round 2

@@ -157,3 +157,31 @@ def test_memory_response_is_the_stored_targets_padded() -> None:
     ids, val = memory.memory_response(t, "scores")
     assert ids.tolist() == [[7, -1, -1], [4, 5, 6]]
     np.testing.assert_allclose(val, [[0.9, 0, 0], [0.3, 0.2, 0.1]], atol=1e-7)
+
+
+def test_a_sample_enters_the_memory_with_the_policys_logits_and_keeps_them() -> None:
+    lib = fx.tiny_library()
+    ids1 = ["run/1/s0/10", "run/1/s1/10"]
+    rows1 = _target_rows(ids1, ["a", "b"], ["near", "far"], [["risk"], ["failure"]], [None, None], [0.9, 0.8])
+    logits1 = {ids1[0]: [1.5, -0.5], ids1[1]: [0.25, 0.75]}
+    table1, mem1 = memory.update_memory(None, (rows1, fx.random_samples(2, lib, 0, prefix="x")), {}, 1, CFG,
+                                        responses=logits1)
+    assert {r["sample_id"]: r["response_logits"] for r in table1.to_pylist()} == logits1
+    ids, val = memory.memory_response(table1)  # der_target "logits": the stored logits, not the scores
+    by_row = {r["sample_index"]: r for r in table1.to_pylist()}
+    for row in range(2):
+        assert ids[row].tolist() == [1, 2]
+        np.testing.assert_allclose(val[row], logits1[by_row[row]["sample_id"]])
+    # round 2: the old row keeps the logits it entered with; a new row without a response gets no DER dims
+    rows2 = _target_rows(["run/2/s2/10"], ["a"], ["far"], [["risk"]], [None], [0.7])
+    table2, _ = memory.update_memory((table1, mem1), (rows2, fx.random_samples(1, lib, 1, prefix="y")), {}, 2, CFG,
+                                     responses={"run/1/s0/10": [9.0, 9.0]})
+    d2 = {r["sample_id"]: r for r in table2.to_pylist()}
+    assert d2[ids1[0]]["response_logits"] == logits1[ids1[0]] and d2["run/2/s2/10"]["response_logits"] is None
+    ids2, _ = memory.memory_response(table2)
+    assert (ids2[d2["run/2/s2/10"]["sample_index"]] == -1).all()
+    with pytest.raises(ValueError, match="3 response logits for 1 target"):
+        bad = _target_rows(["run/2/s3/10"], ["a"], ["far"], [["risk"]], [None], [0.7])
+        bad = bad.set_column(bad.schema.get_field_index("target_ids"), "target_ids", pa.array([[4]]))
+        memory.update_memory(None, (bad, fx.random_samples(1, lib, 2, prefix="z")), {}, 2, CFG,
+                             responses={"run/2/s3/10": [1.0, 2.0, 3.0]})

@@ -8,6 +8,7 @@ import pytest
 import scenes
 from r2lpl.model import anchors, targets
 from r2lpl.sim import controller, maps, planners, runner, types
+from r2lpl.storage import schemas
 from r2lpl.tasks import retrieve
 
 C = retrieve.RecoverabilityClass
@@ -183,6 +184,23 @@ def test_a_frame_with_no_valid_anchor_is_discarded_and_counted(road) -> None:
     assert counts.unrecoverable == {retrieve.NO_VALID_ANCHOR: 2, retrieve.NO_EXPERT_FUTURE: 0,
                                     retrieve.LOW_BEST_SCORE: 0}
     assert sum(counts.by_class.values()) == 1
+
+
+def test_a_frame_whose_best_score_is_at_most_the_floor_is_dropped_and_counted(road) -> None:
+    state = log_state(scenes.straight_scenario("free"), 40)
+    scene = retrieve.restore_scene(scenes.straight_scenario("free"), 40, state, road_map=road)
+    kept = retrieve.retrieve_target(scene, fan_library(), retrieve.RetrievalConfig(min_best_score=None))
+    assert isinstance(kept, retrieve.RetrievedTarget)
+    y_star = kept.best_score
+    at_floor = retrieve.retrieve_target(scene, fan_library(), retrieve.RetrievalConfig(min_best_score=y_star))
+    assert isinstance(at_floor, retrieve.Unrecoverable) and at_floor.reason == retrieve.LOW_BEST_SCORE
+    assert at_floor.best_score == pytest.approx(y_star) and at_floor.num_preselected == kept.num_preselected
+    below = retrieve.retrieve_target(scene, fan_library(), retrieve.RetrievalConfig(min_best_score=y_star - 1e-3))
+    assert isinstance(below, retrieve.RetrievedTarget)
+    assert retrieve.keeps_frame(0.16) and not retrieve.keeps_frame(0.15)  # the default floor, 0.15
+    assert schemas.DISCARD_REASONS == retrieve.UNRECOVERABLE_REASONS  # the catalog view counts each
+    counts = retrieve.count_outcomes([at_floor, below])
+    assert counts.retrieved == 1 and counts.unrecoverable[retrieve.LOW_BEST_SCORE] == 1
 
 
 def test_the_target_before_a_collision_brakes_or_swerves_and_is_feasible(road) -> None:
