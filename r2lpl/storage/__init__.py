@@ -8,8 +8,9 @@ Depends on nothing else of ours (stdlib, pyarrow, duckdb only).
 - ``catalog``: ``Catalog`` (``register_run``, ``register_artifact``, ``stage_started``,
   ``stage_finished``, ``find_artifacts``, ``query``, ``connect``), ``CatalogError``.
 - ``resume``: ``stage_key``, ``code_version``, ``cached``, ``check``.
+- ``views``: ``DERIVED_VIEWS`` (SQL views over the Parquet views: ``round_diagnostics``).
 """
 
-from r2lpl.storage import catalog, resume, schemas, store
+from r2lpl.storage import catalog, resume, schemas, store, views
 
-__all__ = ["catalog", "resume", "schemas", "store"]
+__all__ = ["catalog", "resume", "schemas", "store", "views"]

@@ -49,7 +49,7 @@ import duckdb
 import pyarrow as pa
 
 from r2lpl import jsonable
-from r2lpl.storage import schemas, store as store_lib
+from r2lpl.storage import schemas, store as store_lib, views as views_lib
 
 log = logging.getLogger(__name__)
 
@@ -57,34 +57,6 @@ CATALOG_FILE = "catalog.duckdb"
 SNAPSHOT_FILE = "catalog.snapshot.duckdb"  # what readers open: the tables as of the last commit
 ALIAS = "catalog"  # the attached file's name inside a session: `catalog.artifacts`
 VIEWS = tuple(schemas.SCHEMAS)
-# Views over the Parquet views, SQL only: name -> (SELECT, the views it reads). Each is made in a
-# session whose views include all it reads (a query naming it gets them).
-_COUNTS = ", ".join(
-    [f"count(*) FILTER (NOT discarded AND state_class = '{c}') AS kept_{c}" for c in schemas.STATE_CLASSES]
-    + [f"count(*) FILTER (NOT discarded AND primary_reason = '{g}') AS kept_{g}" for g in schemas.REASONS]
-    + [f"count(*) FILTER (discarded AND discard_reason = '{r}') AS discarded_{r}"
-       for r in schemas.DISCARD_REASONS])
-ROUND_DIAGNOSTICS_SQL = f"""
-WITH kept AS (SELECT run, round, target_ids[1] AS teacher FROM targets WHERE NOT discarded AND len(target_ids) > 0),
-     per_teacher AS (SELECT run, round, teacher, count(*) AS n FROM kept GROUP BY ALL),
-     ranked AS (SELECT *, row_number() OVER (PARTITION BY run, round ORDER BY n DESC, teacher) AS rank
-                FROM per_teacher),
-     concentration AS (SELECT run, round, sum(n) AS kept_targets, count(*) AS distinct_teachers,
-                              max(n) / sum(n) AS teacher_top1_share,
-                              sum(n) FILTER (rank <= 10) / sum(n) AS teacher_top10_share
-                       FROM ranked GROUP BY ALL),
-     counts AS (SELECT run, round, count(*) AS mined_frames, {_COUNTS} FROM targets GROUP BY ALL)
-SELECT coalesce(c.run, d.run) AS run, coalesce(c.round, d.round) AS round, c.mined_frames,
-       coalesce(k.kept_targets, 0) AS kept_targets, k.distinct_teachers, k.teacher_top1_share,
-       k.teacher_top10_share, c.* EXCLUDE (run, round, mined_frames), d.* EXCLUDE (run, round, shard, path)
-FROM counts c LEFT JOIN concentration k ON k.run = c.run AND k.round = c.round
-FULL JOIN train_diagnostics d ON d.run = c.run AND d.round = c.round
-"""
-DERIVED_VIEWS: dict[str, tuple[str, tuple[str, ...]]] = {
-    # per round: teacher concentration (top-1 / top-10 share of the kept targets' teachers),
-    # frames per class, reason and discard reason, and the train stage's diagnostics
-    "round_diagnostics": (ROUND_DIAGNOSTICS_SQL, ("targets", "train_diagnostics")),
-}
 CATALOG_TABLES = ("runs", "artifacts", "stage_runs")
 STAGE_STATUSES = ("running", "completed", "failed", "cached", "abandoned")
 DEFAULT_LOCK_TIMEOUT_S = 60.0
@@ -575,7 +547,7 @@ class Catalog:
                 cur.unregister("_r2lpl_empty")
             else:
                 cur.execute(f"CREATE OR REPLACE TEMP VIEW {table} AS {sql}")
-        for name, (sql, reads) in DERIVED_VIEWS.items():
+        for name, (sql, reads) in views_lib.DERIVED_VIEWS.items():
             if all(t in tables for t in reads):
                 cur.execute(f"CREATE OR REPLACE TEMP VIEW {name} AS {sql}")
 
@@ -608,7 +580,7 @@ class Catalog:
         # Make only the views the query reads (none read = SHOW TABLES and the like). A reader
         # attaches the snapshot, which holds no lock a writer needs, whenever there is a catalog:
         # its registered sizes tell a truncated file from a whole one.
-        wanted = set(names or ()) | {t for d, (_, reads) in DERIVED_VIEWS.items() if d in (names or ()) for t in reads}
+        wanted = views_lib.reads_of(names or ())
         views = [v for v in VIEWS if names is not None and v in wanted] or list(VIEWS)
         attach = (names is None or len(views) == len(VIEWS) or any(t in names for t in CATALOG_TABLES)
                   or (read_only and self.path.is_file()))

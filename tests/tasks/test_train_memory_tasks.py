@@ -199,3 +199,40 @@ def test_a_round_without_targets_keeps_the_policy_and_carries_the_memory_over(in
     new = memory_task.load_memory(root, m2)[0].to_pylist()
     assert {r["sample_id"] for r in new} == set(old)
     assert all(not r["revisited"] and r["difficulty"] == old[r["sample_id"]]["priority"] for r in new)
+
+
+def test_the_train_stage_holds_out_scenarios_and_writes_the_diagnostics_and_the_responses(inputs) -> None:
+    from r2lpl.model import diagnostics
+
+    root, st = inputs["root"], inputs["st"]
+    cfg = config_lib.LPLConfig(epochs=2, batch_size=4, lr=1e-3, holdout_fraction=0.5)
+    samples1 = [inputs["ret1"].file("/samples.npz")]
+    t1 = train_task.train_task.fn(root, RUN, 1, inputs["base"], samples1, None, inputs["expert"], cfg)
+    new = samples.SampleSet.load(st.abspath(samples1[0].rel_path))
+    held = diagnostics.held_out_scenarios(new.scenario_id, 0.5, "round=1")
+    assert 0 < held.sum() < new.size  # the fixture's 9 scenarios: some held out, some trained
+    diag = pq.read_table(st.abspath(t1.file("/train_diagnostics.parquet").rel_path)).to_pylist()
+    assert len(diag) == 1
+    d = diag[0]
+    assert (d["num_new"], d["num_trained"], d["num_held_out"]) == (9, 9 - held.sum(), held.sum())
+    assert d["held_out_scenarios"] == len(set(new.scenario_id[held].tolist())) and d["teacher_target"] == "soft" and d["der_target"] == "logits"
+    for k in ("expert_top1_before", "expert_top1_after", "train_top1_before", "train_top1_after",
+              "held_out_top1_before", "held_out_top1_after"):
+        assert 0.0 <= d[k] <= 1.0, k
+    assert d["der_target_entropy"] is None and d["stored_response_entropy"] > 0.0  # round 1: no memory yet
+    # a held-out sample is never trained on
+    losses = pq.read_table(st.abspath(t1.file("/sample_losses.parquet").rel_path)).to_pylist()
+    trained_ids = {r["sample_id"] for r in losses if r["source"] == "new"}
+    held_ids = {memory_task.sample_id(RUN, 1, s, t) for s, t in zip(new.scenario_id[held], new.step[held])}
+    assert trained_ids and not trained_ids & held_ids
+    # the responses are the trained policy's logits at each new sample's stored anchors, and the memory keeps them
+    model, _, _ = checkpoint.load_checkpoint(st.abspath(t1.file("/checkpoint.pt").rel_path))
+    ids, logits = diagnostics.policy_response(model, new)
+    resp = {r["sample_id"]: r for r in pq.read_table(st.abspath(t1.file("/responses.parquet").rel_path)).to_pylist()}
+    for j in range(new.size):
+        r = resp[memory_task.sample_id(RUN, 1, str(new.scenario_id[j]), int(new.step[j]))]
+        assert r["target_ids"] == ids[j][ids[j] >= 0].tolist()
+        np.testing.assert_allclose(r["response_logits"], logits[j][ids[j] >= 0], rtol=1e-6)
+    m1 = memory_task.memory_update_task.fn(root, RUN, 1, None, [inputs["ret1"]], t1, MEMORY)
+    for row in memory_task.load_memory(root, m1)[0].to_pylist():
+        assert row["response_logits"] == pytest.approx(resp[row["sample_id"]]["response_logits"])
