@@ -24,9 +24,9 @@ WITH kept AS (SELECT run, round, target_ids[1] AS teacher FROM targets WHERE NOT
      per_teacher AS (SELECT run, round, teacher, count(*) AS n FROM kept GROUP BY ALL),
      ranked AS (SELECT *, row_number() OVER (PARTITION BY run, round ORDER BY n DESC, teacher) AS rank
                 FROM per_teacher),
-     concentration AS (SELECT run, round, sum(n) AS kept_targets, count(*) AS distinct_teachers,
-                              max(n) / sum(n) AS teacher_top1_share,
-                              sum(n) FILTER (rank <= 10) / sum(n) AS teacher_top10_share
+     concentration AS (SELECT run, round, CAST(sum(n) AS BIGINT) AS kept_targets, count(*) AS distinct_teachers,
+                              CAST(max(n) / sum(n) AS DOUBLE) AS teacher_top1_share,
+                              CAST(sum(n) FILTER (rank <= 10) / sum(n) AS DOUBLE) AS teacher_top10_share
                        FROM ranked GROUP BY ALL),
      counts AS (SELECT run, round, count(*) AS mined_frames, {_COUNTS} FROM targets GROUP BY ALL)
 SELECT coalesce(c.run, d.run) AS run, coalesce(c.round, d.round) AS round, c.mined_frames,

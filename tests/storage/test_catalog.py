@@ -372,6 +372,7 @@ def test_the_round_diagnostics_view_gives_teacher_shares_counts_and_the_train_fi
     cat.register_artifact("demo", 1, "train", None, "train_diagnostics", f3, "parquet", "k3", "v0")
     out = {r["round"]: r for r in cat.query("SELECT * FROM round_diagnostics ORDER BY round").to_pylist()}
     r1, r2 = out[1], out[2]
+    assert type(r1["kept_targets"]) is int and type(r1["teacher_top1_share"]) is float  # plain SQL types
     assert r1["mined_frames"] == 12 and r1["kept_targets"] == 10 and r1["distinct_teachers"] == 4
     assert r1["teacher_top1_share"] == pytest.approx(0.6) and r1["teacher_top10_share"] == pytest.approx(1.0)
     assert (r1["kept_far"], r1["kept_near"], r1["kept_recoverable"]) == (7, 3, 0)
