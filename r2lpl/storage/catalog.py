@@ -49,7 +49,7 @@ import duckdb
 import pyarrow as pa
 
 from r2lpl import jsonable
-from r2lpl.storage import schemas, store as store_lib
+from r2lpl.storage import schemas, store as store_lib, views as views_lib
 
 log = logging.getLogger(__name__)
 
@@ -547,6 +547,9 @@ class Catalog:
                 cur.unregister("_r2lpl_empty")
             else:
                 cur.execute(f"CREATE OR REPLACE TEMP VIEW {table} AS {sql}")
+        for name, (sql, reads) in views_lib.DERIVED_VIEWS.items():
+            if all(t in tables for t in reads):
+                cur.execute(f"CREATE OR REPLACE TEMP VIEW {name} AS {sql}")
 
     # --- queries -----------------------------------------------------------------------------
 
@@ -577,7 +580,8 @@ class Catalog:
         # Make only the views the query reads (none read = SHOW TABLES and the like). A reader
         # attaches the snapshot, which holds no lock a writer needs, whenever there is a catalog:
         # its registered sizes tell a truncated file from a whole one.
-        views = [v for v in VIEWS if names is not None and v in names] or list(VIEWS)
+        wanted = views_lib.reads_of(names or ())
+        views = [v for v in VIEWS if names is not None and v in wanted] or list(VIEWS)
         attach = (names is None or len(views) == len(VIEWS) or any(t in names for t in CATALOG_TABLES)
                   or (read_only and self.path.is_file()))
         try:
