@@ -61,7 +61,7 @@ class PlannerConfig:
 
     @staticmethod
     def preset(name: str) -> "PlannerConfig":
-        """tiny (tests), cpu (default: a batch of 64 scenes in ≤ 100 ms on one core), paper."""
+        """tiny (tests), cpu (default; bench/planner.py gives its cost per batch of 64 scenes), paper."""
         if name not in PRESETS:
             raise ValueError(f"unknown planner preset {name!r}: choose one of {', '.join(PRESETS)}")
         return PRESETS[name]
@@ -81,14 +81,15 @@ PRESETS = {
         num_anchors=anchors_lib.PRESET_K["tiny"], hidden=32, heads=2, encoder_depth=1, decoder_depth=1,
         mlp_ratio=2, fourier_bands=2,
         features=features_lib.FeatureConfig(max_agents=8, max_lanes=16, points_per_lane=8, max_static=4)),
-    # sized for 64 scenes x 1024 anchors in <= 100 ms on one core: the per-query work on the
-    # (B, K, D) activations (cross-attention over ~53 tokens, the MLP, two LayerNorms) dominates,
-    # so width and token count are kept small (hidden 48 costs ~1.4x, 64 ~2x)
+    # Cost (bench/planner.py, 64 scenes x 1024 anchors, one core): hidden 32 ~87 ms, hidden 64
+    # ~350 ms (280 ms thread CPU); the per-query work on the (B, K, D) activations
+    # (cross-attention over ~53 tokens, the MLP, two LayerNorms) dominates.
     # The base recipe (issue 17, README "A base that reads the scene"): no ego history and state
     # dropout 0.75 lifted the cpu base from 43.9 to 63.3 NR on synth-random (constant velocity
-    # 43.9); with the perturbed samples of model.train.PRESET_PERTURB, 64.1 (synth-hard 60.4).
+    # 43.9); with the perturbed samples of model.train.PRESET_PERTURB, 64.1 (synth-hard 60.4);
+    # hidden 64 with 4 heads (250 k parameters, 12 epochs), 73.3 (synth-hard 68.1).
     "cpu": PlannerConfig(
-        bias=False, ego_history=False, ego_state_dropout=0.75,
+        hidden=64, heads=4, bias=False, ego_history=False, ego_state_dropout=0.75,
         features=features_lib.FeatureConfig(max_agents=16, max_lanes=32, points_per_lane=10, max_static=4)),
     # the paper's code: hidden 256, depths 4 / 8, PyTorch's default feed-forward width 2048 (8 D)
     "paper": PlannerConfig(

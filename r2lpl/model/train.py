@@ -105,7 +105,7 @@ class PretrainResult:
 # 300 warm-up steps reached 1.71 in 12 epochs.
 PRESET_OVERRIDES: dict[str, dict] = {
     "tiny": {"lr": 5e-4, "warmup_steps": 300, "epochs": 20},
-    "cpu": {"lr": 5e-4, "warmup_steps": 300, "epochs": 20},
+    "cpu": {"lr": 5e-4, "warmup_steps": 300, "epochs": 12},  # hidden 64: 12 epochs fit the hour
     "paper": {},
 }
 

@@ -381,7 +381,7 @@ def pretrain(
         help="Validation set: its loss and the checkpoint's closed-loop NR score (default: the loss on "
              "held-out training scenarios, no closed loop).")] = None,
     epochs: Annotated[Optional[int], typer.Option(
-        min=1, help="Passes over the samples (default per preset: cpu/tiny 20, paper 30 as METHOD.md).")] = None,
+        min=1, help="Passes over the samples (default per preset: cpu 12, tiny 20, paper 30 as METHOD.md).")] = None,
     lr: Annotated[Optional[float], typer.Option(
         min=0.0, help="Peak learning rate (default per preset: cpu/tiny 5e-4, paper 1e-4).")] = None,
     warmup_steps: Annotated[Optional[int], typer.Option(
