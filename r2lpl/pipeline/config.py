@@ -24,6 +24,8 @@ from r2lpl.sim import types as sim_types
 from r2lpl.sim.synthetic import splits
 
 PRESETS = ("tiny", "cpu", "paper", "demo")
+# The `cpu` base `make demo` starts from (bases/README.md: the `r2lpl pretrain` command that made it)
+DEMO_BASE = pathlib.Path(__file__).resolve().parent / "bases" / "cpu-base.pt"
 DEFAULT_PRESET = "cpu"
 TaskRunnerName = Literal["threads", "processes", "dask"]
 
@@ -328,8 +330,11 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
                       "scenario_types": ["starting_left_turn", "starting_straight_traffic_light_intersection_traversal",
                                          "stopping_with_lead", "high_lateral_acceleration",
                                          "waiting_for_pedestrian_to_cross", "near_multiple_vehicles", "changing_lane"]},
-        "evaluate": {"planners": ["log-replay"], "agents": ["log", "idm"], "batch_size": 64, "shards": 2},
-        "pretrain": {"preset": "cpu", "epochs": 6, "stride_steps": 10,
+        "evaluate": {"planners": ["log-replay", "constant-velocity"], "agents": ["log", "idm"], "batch_size": 64,
+                     "shards": 2},
+        # the kept cpu base (issue 19: a base competent on the demo's set); pretraining it here
+        # would take the hour the demo does not have. The small synth-train set feeds the expert mix.
+        "pretrain": {"preset": "cpu", "stride_steps": 10, "base_checkpoint": str(DEMO_BASE),
                      "scenarios": {"split": "synth-train", "num": 2, "workers": 2}},
         "rollout": {"shards": 2},
         "retrieve": {"max_candidates": 256},
