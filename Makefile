@@ -45,6 +45,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/catalog.py
 	$(BIN)/python bench/planner.py
 	$(BIN)/python bench/retrieve.py
+	$(BIN)/python bench/micro.py
 	$(BIN)/python bench/importer.py
 
 clean:

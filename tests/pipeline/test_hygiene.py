@@ -33,15 +33,23 @@ MISSING = "/nonexistent/set"
     (cli.app, ["flow", "rocl", "--preset", "tiny", "--round", "1"]),
     (demo.app, ["--preset", "tiny"]),
 ])
-def test_a_missing_scenario_path_is_one_line_rc_2_and_nothing_written(app, args, tmp_path) -> None:
+def test_a_missing_scenario_path_is_one_line_rc_2_and_nothing_written(app, args, tmp_path, monkeypatch) -> None:
+    started = []  # every child servers.start_process would start (a Prefect server, a worker)
+
+    def refuse(cmd, env, log_path):
+        started.append(cmd)
+        raise RuntimeError("a process was started before the inputs were checked")
+
+    monkeypatch.setattr(servers, "start_process", refuse)
+    children = set(psutil.Process().children(recursive=True))  # e.g. a session fixture's server
     store = tmp_path / "store"
-    t0 = time.monotonic()
     res = CliRunner().invoke(app, [*args, "--store", str(store), "--set", f"scenarios.path={MISSING}"])
+    assert started == []  # refused before any server starts
     assert res.exit_code == 2, res.output
     lines = res.output.strip().splitlines()
     assert len(lines) == 1 and "scenarios.path" in lines[0] and MISSING in lines[0], res.output
     assert not store.exists()  # no store, no catalog, no server home
-    assert time.monotonic() - t0 < 10  # refused before any server starts
+    assert set(psutil.Process().children(recursive=True)) <= children  # nor any other child process
 
 
 def test_a_missing_base_checkpoint_is_refused_before_the_store_is_written(tmp_path) -> None:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -373,31 +371,6 @@ def test_initial_state_from_track_recovers_the_logs_kinematics():
     single = controller.initial_state_from_track(*(a[:, -1] for a in hist))[0]
     np.testing.assert_array_equal(single[:4], state[:4])
     assert not single[S.ACCELERATION:].any()
-
-
-def test_track_time_at_batch_256(capsys):
-    rng = np.random.default_rng(0)
-    batch = 256
-    states = np.zeros((batch, controller.NUM_STATES))
-    states[:, S.HEADING] = rng.uniform(-np.pi, np.pi, batch)
-    states[:, S.VELOCITY] = rng.uniform(0.0, 15.0, batch)
-    lines = []
-    for label, times in (("4 s plan at 0.1 s", np.arange(1, 41) * 0.1),
-                         ("4 s plan at 0.2 s", np.arange(1, 21) * 0.2),
-                         ("8 s plan at 0.1 s", np.arange(1, 81) * 0.1)):
-        dist = states[:, S.VELOCITY, None] * times
-        heading = states[:, S.HEADING, None] + 0.01 * dist
-        plans = np.stack([dist * np.cos(heading), dist * np.sin(heading), heading], axis=-1)
-        controller.track(states, plans, times, DT_S)
-        best = np.inf
-        for _ in range(5):
-            start = time.perf_counter()
-            for _ in range(50):
-                controller.track(states, plans, times, DT_S)
-            best = min(best, (time.perf_counter() - start) / 50)
-        lines.append(f"track, B=256, {label}: {best * 1e3:.3f} ms per call")
-    with capsys.disabled():
-        print("\n" + "\n".join(lines))
 
 
 def test_the_compiled_fixed_plan_tracker_matches_the_array_code() -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 import math
 import pathlib
-import time
 
 import matplotlib
 import numpy as np
@@ -72,13 +71,11 @@ def _turn_deg(a: float, b: float) -> float:
     return abs(math.degrees(float(types.wrap_angle(b - a))))
 
 
-def test_catalog_names_every_map_and_builds_quickly() -> None:
-    start = time.perf_counter()
+def test_catalog_has_every_map_in_order_each_named_by_its_map_id() -> None:
+    """(Its build time, goal < 2 s, is bench/micro.py's ``layout_catalog_first_s``.)"""
     cat = synthetic.layout_catalog(SEED)
-    elapsed = time.perf_counter() - start
     assert list(cat) == list(synthetic.CATALOG_MAP_IDS)
     assert all(layout.map_id == name for name, layout in cat.items())
-    assert elapsed < 2.0, f"catalog took {elapsed:.2f} s"
 
 
 @pytest.mark.parametrize("name", NAMES)

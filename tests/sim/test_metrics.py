@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -383,13 +382,3 @@ def test_batched_metrics_equal_a_loop_over_scenarios(road) -> None:
     assert 0 < (batch.values["no_ego_at_fault_collisions"] < 1).sum() < len(scenes)  # both outcomes
     for i, scene in enumerate(scenes):
         _assert_same(batch, metrics.evaluate_episodes(scene), i)
-
-
-def test_evaluate_episodes_timing_is_printed(road) -> None:
-    """Not asserted: B = 64 random scenes x 150 steps (run with -s to read the time)."""
-    rng = np.random.default_rng(3)
-    batch = stack([_random_episode(rng, road, 150) for _ in range(64)])
-    metrics.evaluate_episodes(batch)
-    t0 = time.perf_counter()
-    metrics.evaluate_episodes(batch)
-    print(f"\nevaluate_episodes B=64 T=150: {1e3 * (time.perf_counter() - t0):.1f} ms")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -239,24 +238,6 @@ def test_register_adds_both_planners() -> None:
     assert sorted(registry) == ["pdm", "pdm-privileged"]
     assert [registry[n]().privileged for n in ("pdm", "pdm-privileged")] == [False, True]
     assert registry["pdm-privileged"]().name == "pdm-privileged"
-
-
-def test_plan_time_for_a_batch_of_64(road) -> None:
-    """Reports the cost of one plan call (B = 1 and B = 64 scenes on one map); no bound asserted
-    (shared CI hosts are noisy), the reply of the change records the numbers."""
-    rng = np.random.default_rng(1)
-    scen = [straight_scenario(f"t{i}", speed_mps=float(rng.uniform(3.0, 12.0)),
-                              others=[dict(x=float(rng.uniform(50.0, 200.0)), y=3.5 * int(rng.integers(0, 2)),
-                                           speed=float(rng.uniform(0.0, 12.0))) for _ in range(8)])
-            for i in range(64)]
-    for size in (1, 64):
-        obs = _observation(road, scen[:size], steps=1)
-        planner = pdm.PDMPlanner()
-        planner.plan(obs)
-        t0 = time.perf_counter()
-        for _ in range(3):
-            planner.plan(obs)
-        print(f"pdm plan, B={size}: {(time.perf_counter() - t0) / 3 * 1e3:.1f} ms per call")
 
 
 def test_logged_forecast_continues_at_constant_velocity_past_the_log() -> None:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -315,12 +313,3 @@ def test_rollout_with_the_lqr_tracks_a_straight_plan() -> None:
     assert out.speed[0, -1] < out.speed[0, 0]
     with pytest.raises(ValueError, match="controller"):
         scorer.rollout_candidates(state, anchors, times, STEPS, DT, controller="pid")
-
-
-def test_score_candidates_timing_is_printed(road, route) -> None:
-    """Not asserted: 1024 random candidates x 40 steps against 8 objects (run with -s)."""
-    poses, speed, agents, cats = _random_case(2, num_cand=1024)
-    scorer.score_candidates(poses, speed, agents, cats, road, route)
-    t0 = time.perf_counter()
-    scorer.score_candidates(poses, speed, agents, cats, road, route)
-    print(f"\nscore_candidates C=1024 T=40 N=8: {1e3 * (time.perf_counter() - t0):.1f} ms")

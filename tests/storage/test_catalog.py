@@ -270,11 +270,11 @@ def test_a_truncated_parquet_file_is_left_out_of_its_view_with_a_warning_and_oth
 
 
 _HELD_READER = """
-import sys, time
+import sys
 from r2lpl.storage import catalog as catalog_lib
 with catalog_lib.Catalog(sys.argv[1]).connect() as con:
     print(con.execute("SELECT count(*) FROM artifacts").fetchone()[0], flush=True)
-    time.sleep(float(sys.argv[2]))
+    sys.stdin.readline()  # the session stays open until the test says
     print(con.execute("SELECT count(*) FROM artifacts").fetchone()[0], flush=True)
 """
 
@@ -283,16 +283,18 @@ def test_a_read_session_held_open_neither_stalls_nor_fails_the_writer(tmp_path) 
     store = store_lib.Store(tmp_path)
     cat = catalog_lib.Catalog(tmp_path, lock_timeout_s=1.0)  # a writer that gives up after 1 s
     _put(store, cat, 0, 2, shard=0)
-    reader = subprocess.Popen([sys.executable, "-c", _HELD_READER, str(tmp_path), "6"], stdout=subprocess.PIPE,
-                              text=True)
+    reader = subprocess.Popen([sys.executable, "-c", _HELD_READER, str(tmp_path)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
     try:
         assert reader.stdout.readline().strip() == "1"
-        t0 = time.monotonic()
-        for i in range(1, 6):  # while the session is open, each write has 1 s to get the lock
+        # the session stays open until the writes are done: a write that waited for it to close
+        # would wait for ever, so gives up after its 1 s and raises
+        for i in range(1, 6):
             _put(store, cat, 0, 2, shard=i, key=f"k{i}")
             cat.stage_started("demo", 0, "mine", f"k{i}")
-        assert time.monotonic() - t0 < 5.0
         assert reader.poll() is None, "the reader must still be holding its session"
+        reader.stdin.write("done\n")
+        reader.stdin.flush()
         # the reader's session keeps the catalog as of its start: one consistent state
         assert reader.stdout.readline().strip() == "1"
     finally:

@@ -102,14 +102,11 @@ def test_short_work_prints_no_progress_and_a_step_count_carries_its_loss() -> No
     assert log.lines == ["train: 100/300 steps (33 %), 0.769 steps/s, ~4 min 20 s left, loss 1.2345"]
 
 
-def test_progress_costs_microseconds_between_lines() -> None:
-    import time
-
+def test_progress_logs_nothing_between_lines() -> None:
+    """200 000 calls inside one throttle interval write no line (the cost per call, goal < 5 us,
+    is bench/micro.py's ``progress_advance_us_per_call``)."""
     log = _Lines()
     p = common.Progress("x", 10**6, every_s=3600.0, log=log)
-    t0 = time.perf_counter()
     for _ in range(200_000):
         p.advance()
-    per_call_s = (time.perf_counter() - t0) / 200_000
-    assert per_call_s < 5e-6, per_call_s  # a rollout batch or a retrieved frame costs milliseconds
     assert log.lines == []
