@@ -35,6 +35,23 @@ def _triangles(poly: shapely.Polygon, vertices: np.ndarray) -> np.ndarray:
     return idx.reshape(-1, 3).astype(np.int64)
 
 
+def valid_polygons(geom) -> list[shapely.Polygon]:
+    """The non-empty polygons of ``geom``, each valid: ``shapely.clip_by_rect`` may return a
+    self-intersecting polygon (a hole clipped onto the shell), which GEOS's constrained Delaunay
+    refuses ("Unable to find shell join index"); ``make_valid`` repairs it with the same area."""
+    out = []
+    for poly in shapely.get_parts(geom):
+        if poly.geom_type != "Polygon" or poly.is_empty:
+            continue
+        parts = [poly] if poly.is_valid else shapely.get_parts(shapely.make_valid(poly))
+        for part in parts:
+            if part.geom_type == "MultiPolygon":
+                out.extend(q for q in shapely.get_parts(part) if not q.is_empty)
+            elif part.geom_type == "Polygon" and not part.is_empty:
+                out.append(part)
+    return out
+
+
 def map_layers(road_map: maps_lib.RoadMap, route_lanes: set[int],
                bounds: tuple[float, float, float, float] | None = None
                ) -> tuple[mcap_log.MapLayers, np.ndarray]:
@@ -52,9 +69,7 @@ def map_layers(road_map: maps_lib.RoadMap, route_lanes: set[int],
     for kind, geom in sources:
         if bounds is not None:
             geom = shapely.clip_by_rect(geom, *bounds)
-        for poly in shapely.get_parts(geom):
-            if poly.geom_type != "Polygon" or poly.is_empty:
-                continue
+        for poly in valid_polygons(geom):
             kinds.append(kind)
             rings = [np.asarray(poly.exterior.coords, dtype=np.float64)[:, :2]]
             exteriors.append(rings[0])

@@ -254,6 +254,25 @@ def test_map_polygons_with_holes_are_triangulated_without_the_holes() -> None:
     assert kept.tolist() == [1] and "intersection" not in cropped.polygon_kinds
 
 
+def test_a_crop_that_clipping_makes_self_intersecting_is_repaired_and_triangulated() -> None:
+    """A round-1 rollout on synth-hard failed here: clip_by_rect of the city grid's drivable
+    surface to a drive's bounds gave a self-intersecting polygon, which GEOS cannot triangulate."""
+    from r2lpl.sim import synthetic
+
+    road = maps.RoadMap(synthetic.layout_catalog(0)["city-grid-0"].map)
+    bounds = (-117.11204681319398, 188.8402286920883, 305.5464459178495, 269.9903987635505)
+    clipped = shapely.clip_by_rect(road.drivable, *bounds)
+    assert not all(q.is_valid for q in shapely.get_parts(clipped))  # the premise: clipping broke one
+    layers, _ = mcap_export.map_layers(road, set(), bounds)
+    area = 0.0
+    for k, kind in enumerate(layers.polygon_kinds):
+        if kind == "drivable":
+            tri = layers.polygon_vertices(k)[layers.polygon_triangles[k]]  # (Q, 3, 2)
+            u, w = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+            area += 0.5 * np.abs(u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]).sum()
+    assert area == pytest.approx(clipped.area, rel=1e-9)
+
+
 def test_render_draws_a_png_from_an_mcap_log(simulated, tmp_path) -> None:
     path = mcap_export.write_drive_logs(simulated, tmp_path)[0]
     out = tmp_path / "pic" / "a.png"
