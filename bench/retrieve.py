@@ -24,7 +24,8 @@ import _common
 _common.single_core()
 
 from r2lpl.model import anchors  # noqa: E402
-from r2lpl.sim import maps, planners, runner, scorer  # noqa: E402
+from r2lpl.sim import maps, runner, scorer  # noqa: E402
+from r2lpl.sim import registry
 from r2lpl.tasks import mine, retrieve  # noqa: E402
 
 
@@ -51,7 +52,7 @@ def mined_states(num_scenarios: int, num_frames: int) -> tuple[runner.Simulation
     road = {"bench-road": maps.RoadMap(_common.highway_map())}
     scen = [_common.highway_scenario(i) for i in range(num_scenarios)]
     batch = runner.make_batch(scen, road)
-    result = runner.simulate(batch, planners.make_planner("constant-velocity"), runner.SimConfig())
+    result = runner.simulate(batch, registry.make_planner("constant-velocity"), runner.SimConfig())
     _, frames = mine.mine_rollouts(result)
     pick = np.linspace(0, len(frames) - 1, min(num_frames, len(frames))).round().astype(int)
     print(f"mined {len(frames)} frames in {num_scenarios} rollouts "

@@ -9,7 +9,8 @@ import _common
 
 _common.single_core()
 
-from r2lpl.sim import maps, planners, runner  # noqa: E402
+from r2lpl.sim import maps, runner  # noqa: E402
+from r2lpl.sim import registry
 
 
 def main() -> None:
@@ -21,7 +22,7 @@ def main() -> None:
     road = {"bench-road": maps.RoadMap(_common.highway_map())}
     scenarios = [_common.highway_scenario(i, args.objects) for i in range(args.batch)]
     cfg = runner.SimConfig(controller="lqr", agents="log")
-    planner = planners.make_planner("log-replay")
+    planner = registry.make_planner("log-replay")
     steps_per_scenario = scenarios[0].num_steps - scenarios[0].current_step - 1
 
     def run(batch_scenarios):

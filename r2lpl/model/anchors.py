@@ -11,6 +11,7 @@ import dataclasses
 import hashlib
 import json
 import os
+from typing import Literal
 
 import numpy as np
 
@@ -21,7 +22,8 @@ ANCHOR_DT_S = 0.2  # [s] between anchor poses
 ANCHOR_STEPS = 20  # poses per anchor (4.0 s)
 ANCHOR_TIMES_S = (np.arange(1, ANCHOR_STEPS + 1) * ANCHOR_DT_S)  # (20,) [s] 0.2 … 4.0
 ANCHOR_TIMES_S.setflags(write=False)  # shared module constant: nobody may edit it in place
-PRESET_K = {"tiny": 64, "cpu": 1024, "paper": 4096}
+Preset = Literal["tiny", "cpu", "paper"]  # the model sizes (model.planner.PRESETS): tiny = tests
+PRESET_K: dict[str, int] = {"tiny": 64, "cpu": 1024, "paper": 4096}
 # Vehicles whose logs are also expert futures: their motion is car-like, pedestrians' is not.
 AGENT_FUTURE_CATEGORIES = (int(types.ObjectCategory.VEHICLE),)
 _DIST_BLOCK = 1 << 23  # distance entries per block in k-means (64 MB of float64)

@@ -26,64 +26,66 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Callable
+from typing import Annotated, Callable, Optional
 
 import numpy as np
 import torch
 
-from r2lpl.model import losses
+from r2lpl import configs
+from r2lpl.model import loop, losses
 from r2lpl.model import samples as samples_lib
 from r2lpl.model import schedule
 
 SOURCES = ("new", "memory", "expert")  # sample_losses.source values: D_r, M_r, D_E^r
 
 
-@dataclasses.dataclass(frozen=True)
+@configs.stage_config
 class LPLConfig:
-    """METHOD.md §6 numbers as defaults (paper, or its code where marked); the rest is ours."""
+    """METHOD.md §6 numbers as defaults (paper, or its code where marked); the rest is ours.
+    Baselines (METHOD.md §7): R²-style SFT = use_memory, use_der, use_expert_mix all false;
+    expert-log SFT = expert_only; R²LPL without expert mix = use_expert_mix false."""
 
-    lambda_rep: float = 1.0  # λ_rep on E_M L_AS (paper)
-    lambda_der: float = 0.25  # λ_DER on E_M L_DER (paper)
-    eps_d: float = 1.0  # ε_d, DER softmax temperature (paper)
-    expert_mix_ratio: float = 0.25  # |D_E^r| = ratio x |D_r| ... (paper)
-    lambda_e: float = 0.25  # λ_E on E_DE L_AS (paper)
-    expert_cap: int = 20_000  # ... and at most this many expert samples (paper)
-    epochs: int = 20  # per round (paper)
-    batch_size: int = 24  # samples of D_r ∪ D_E^r per step (paper)
-    memory_batch_size: int | None = None  # memory samples per step; None: batch_size (code: the same size)
-    lr: float = 8e-5  # AdamW, cosine from lr ... (code)
-    min_lr: float = 1e-5  # ... to this floor at the last step (code)
-    warmup_steps: int = 0  # linear warm-up steps (ours; the round starts from a trained policy)
-    weight_decay: float = 0.01  # AdamW (code, as pretraining)
-    num_candidates: int = 256  # candidate subset C(s) of L_AS (METHOD.md §3, code: 128-256)
-    num_negatives: int = 128  # ... of which at least this many (<= C/2) are random anchors (ours, losses.candidate_subset)
-    eps: float = 1.0  # softmax temperature of q^θ in L_AS
-    lambda_kl: float = 0.1  # λ_KL in L_AS (paper)
+    lambda_rep: Annotated[float, configs.field("λ_rep on E_M L_AS (paper)", ge=0.0)] = 1.0
+    lambda_der: Annotated[float, configs.field("λ_DER on E_M L_DER (paper)", ge=0.0)] = 0.25
+    eps_d: Annotated[float, configs.field("ε_d, DER softmax temperature (paper)", gt=0.0)] = 1.0
+    expert_mix_ratio: Annotated[float, configs.field("|D_E^r| = ratio x |D_r| ... (paper)", ge=0.0)] = 0.25
+    lambda_e: Annotated[float, configs.field("λ_E on E_DE L_AS (paper)", ge=0.0)] = 0.25
+    expert_cap: Annotated[int, configs.field("... and at most this many expert samples (paper)", ge=1)] = 20_000
+    epochs: Annotated[int, configs.field("passes per round (paper)", ge=1)] = 20
+    batch_size: Annotated[int, configs.field("samples of D_r ∪ D_E^r per step (paper)", ge=1)] = 24
+    memory_batch_size: Annotated[Optional[int], configs.field(
+        "memory samples per step; None: batch_size (code: the same size)", ge=1)] = None
+    lr: Annotated[float, configs.field("AdamW, cosine from lr ... (code); 0 measures without learning", ge=0.0)] = 8e-5
+    min_lr: Annotated[float, configs.field("... to this floor at the last step (code)", ge=0.0)] = 1e-5
+    warmup_steps: Annotated[int, configs.field(
+        "linear warm-up steps (ours; the round starts from a trained policy)", ge=0)] = 0
+    weight_decay: Annotated[float, configs.field("AdamW (code, as pretraining)", ge=0.0)] = 0.01
+    num_candidates: Annotated[int, configs.field("candidate subset C(s) of L_AS (METHOD.md §3, code: 128-256)",
+                                                 ge=1)] = 256
+    num_negatives: Annotated[int, configs.field(
+        "... of which at least this many (<= C/2) are random anchors (ours, losses.candidate_subset)", ge=0)] = 128
+    eps: Annotated[float, configs.field("softmax temperature of q^θ in L_AS", gt=0.0)] = 1.0
+    lambda_kl: Annotated[float, configs.field("λ_KL in L_AS (paper)", ge=0.0)] = 0.1
     # variants (METHOD.md §7)
-    use_memory: bool = True  # both M_r terms (replay L_AS and DER); off: no memory
-    use_der: bool = True  # the λ_DER term; off: replay without DER
-    use_expert_mix: bool = True  # the λ_E term; off: no expert mix
-    expert_only: bool = False  # expert-log SFT: the expert samples (<= expert_cap) are D, nothing else
-    seed: int = 0
-    max_steps: int | None = None  # stop after this many optimiser steps (demos, tests)
-    time_budget_s: float | None = None  # stop once training has run this long [s]
-    grad_clip_norm: float | None = 1.0  # gradient-norm clipping, as pretraining (ours)
-    torch_threads: int = 1  # intra-op threads while training (see model.train.TrainConfig)
+    use_memory: Annotated[bool, configs.field("both M_r terms (replay L_AS and DER); off: no memory")] = True
+    use_der: Annotated[bool, configs.field("the λ_DER term; off: replay without DER")] = True
+    use_expert_mix: Annotated[bool, configs.field("the λ_E term; off: no expert mix")] = True
+    expert_only: Annotated[bool, configs.field(
+        "expert-log SFT: the expert samples (<= expert_cap) are D, nothing else")] = False
+    seed: Annotated[int, configs.field("round r trains with seed + r (`for_round`)", ge=0)] = 0
+    max_steps: Annotated[Optional[int], configs.field(
+        "stop after this many optimiser steps per round (demos, tests)", ge=1)] = None
+    time_budget_s: Annotated[Optional[float], configs.field(
+        "[s] stop once a round's training has run this long", gt=0.0)] = None
+    grad_clip_norm: Annotated[Optional[float], configs.field(
+        "gradient-norm clipping, as pretraining (ours)", gt=0.0)] = 1.0
+    torch_threads: Annotated[int, configs.field(
+        "intra-op threads while training (see model.train.TrainConfig)", ge=1)] = 1
 
-    def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "num_candidates", "torch_threads", "expert_cap"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"lpl config: {name} must be at least 1, got {getattr(self, name)}")
-        for name in ("memory_batch_size", "max_steps"):
-            if getattr(self, name) is not None and getattr(self, name) < 1:
-                raise ValueError(f"lpl config: {name} must be at least 1 (or null), got {getattr(self, name)}")
-        for name in ("lambda_rep", "lambda_der", "lambda_e", "expert_mix_ratio", "warmup_steps"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"lpl config: {name} must be >= 0, got {getattr(self, name)}")
-        if self.num_negatives < 0:
-            raise ValueError(f"lpl config: num_negatives must be >= 0, got {self.num_negatives}")
-        if self.eps <= 0 or self.eps_d <= 0:
-            raise ValueError(f"lpl config: eps and eps_d must be > 0, got {self.eps}, {self.eps_d}")
+    def for_round(self, round_: int) -> "LPLConfig":
+        """The config round ``round_`` trains with: seeded ``seed + round_``, so rounds draw
+        different shuffles and negatives."""
+        return dataclasses.replace(self, seed=self.seed + int(round_))
 
     @property
     def memory_batch(self) -> int:
@@ -319,6 +321,52 @@ def _stored_logits(model, feats_mem, logits_mem: torch.Tensor, cand_mem: torch.T
     return model(feats_mem, resp_ids.clamp(min=0))
 
 
+@dataclasses.dataclass(frozen=True)
+class _BatchTerms:
+    """One step's batch (global rows ``idx`` = the stream batch, then ``mem`` the memory batch)
+    and its four loss terms; ``loss_as`` (B,) per row, ``der`` (Bm,) per memory row (None: off)."""
+
+    idx: torch.Tensor
+    mem: np.ndarray
+    loss_as: torch.Tensor
+    der: torch.Tensor | None
+    l_new: torch.Tensor
+    l_rep: torch.Tensor
+    l_der: torch.Tensor
+    l_exp: torch.Tensor
+
+
+def round_terms(model, rows: _Rows, main: np.ndarray, mem: np.ndarray, n: int, e: int, k: int, cfg: LPLConfig,
+                gen: torch.Generator) -> _BatchTerms:
+    """METHOD.md §6's terms on one step's batch: E_{D_r} L_AS and E_{D_E^r} L_AS over the stream
+    batch ``main``, and E_M L_AS and E_M L_DER over the memory batch ``mem``, from one forward."""
+    idx = torch.from_numpy(np.concatenate([main, mem]))
+    ids, scores = rows.target_ids[idx], rows.target_scores[idx]
+    cand = losses.candidate_subset(ids, k, cfg.num_candidates, gen, scores, cfg.num_negatives)  # (B, C)
+    y = losses.dense_candidate_targets(cand, ids, scores, k)  # (B, C)
+    feats = rows.feats.take(idx)
+    logits = model(feats, cand)  # (B, C)
+    loss_as, teacher = losses.anchor_score_loss(logits, y, torch.ones_like(cand, dtype=torch.bool),
+                                                cfg.eps, cfg.lambda_kl)
+    valid = teacher >= 0
+    b = len(main)
+    is_new = torch.from_numpy(main < n)
+    zero = logits.new_zeros(())
+    l_new = losses.mean_over_valid(loss_as[:b], valid[:b] & is_new)
+    l_exp = losses.mean_over_valid(loss_as[:b], valid[:b] & ~is_new) if e else zero
+    l_rep, l_der, der = zero, zero, None
+    if len(mem):
+        l_rep = losses.mean_over_valid(loss_as[b:], valid[b:])
+        if cfg.der_on:
+            r_ids = rows.response_ids[torch.from_numpy(mem - n - e)]
+            r_val = rows.response_values[torch.from_numpy(mem - n - e)]
+            o = _stored_logits(model, feats.take(slice(b, None)), logits[b:], cand[b:], r_ids)  # (Bm, W)
+            r_mask = r_ids >= 0
+            der = losses.der_loss(o, r_val, r_mask, cfg.eps_d)
+            l_der = losses.mean_over_valid(der, r_mask.any(1))
+    return _BatchTerms(idx, mem, loss_as, der, l_new, l_rep, l_der, l_exp)
+
+
 def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progress) -> RoundTrainResult:
     t_start = time.perf_counter()
     torch.manual_seed(cfg.seed)  # dropout, if any
@@ -329,95 +377,68 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
     stream = np.flatnonzero(has_pos[:n + e])  # D_r ∪ D_E^r rows that carry a loss
     mem_rows = n + e + np.flatnonzero(has_pos[n + e:])  # memory rows that carry a loss
     k = int(model.cfg.num_anchors)
-    steps_per_epoch = math.ceil(len(stream) / cfg.batch_size)
-    total = cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = schedule.scheduler(opt, lambda s: learning_rate(s, total, cfg))
     model.train()
 
     num_rows = n + e + m
     seen_sum, seen_cnt = np.zeros(num_rows), np.zeros(num_rows, np.int64)  # epoch means, epochs seen
     records: list[tuple[np.ndarray, ...]] = []  # per epoch: (rows, visits, loss_as, loss_der)
-    mem_order, mem_ptr = np.zeros(0, np.int64), 0
+    ep = {}  # this epoch's sums: loss_as, visits, loss_der per global row
+    mem_cycle = {"order": np.zeros(0, np.int64), "ptr": 0}
     history: list[dict] = []
-    step, forwarded, train_seconds, passes = 0, 0, 0.0, 0.0
-    stop = False
-    for epoch in range(cfg.epochs):
-        ep_sum, ep_cnt, ep_der = np.zeros(num_rows), np.zeros(num_rows, np.int64), np.zeros(num_rows)
-        perm = stream[torch.randperm(len(stream), generator=gen).numpy()]
-        for lo in range(0, len(perm), cfg.batch_size):
-            t0 = time.perf_counter()
-            lr = sched.get_last_lr()[0]
-            main = perm[lo:lo + cfg.batch_size]
-            mem = np.zeros(0, np.int64)
-            if len(mem_rows):  # the memory batch: the next rows of a shuffled cycle over M_r
-                want = min(cfg.memory_batch, len(mem_rows))
-                if mem_ptr + want > len(mem_order):
-                    mem_order = np.concatenate([mem_order[mem_ptr:],
-                                                mem_rows[torch.randperm(len(mem_rows), generator=gen).numpy()]])
-                    mem_ptr = 0
-                    mem_order = _dedupe_head(mem_order, want)
-                mem, mem_ptr = mem_order[mem_ptr:mem_ptr + want], mem_ptr + want
-            idx = torch.from_numpy(np.concatenate([main, mem]))
-            ids, scores = rows.target_ids[idx], rows.target_scores[idx]
-            cand = losses.candidate_subset(ids, k, cfg.num_candidates, gen, scores, cfg.num_negatives)  # (B, C)
-            y = losses.dense_candidate_targets(cand, ids, scores, k)  # (B, C)
-            feats = rows.feats.take(idx)
-            logits = model(feats, cand)  # (B, C)
-            loss_as, teacher = losses.anchor_score_loss(logits, y, torch.ones_like(cand, dtype=torch.bool),
-                                                        cfg.eps, cfg.lambda_kl)
-            valid = teacher >= 0
-            b = len(main)
-            is_new = torch.from_numpy(main < n)
-            zero = logits.new_zeros(())
-            l_new = losses.mean_over_valid(loss_as[:b], valid[:b] & is_new)
-            l_exp = losses.mean_over_valid(loss_as[:b], valid[:b] & ~is_new) if e else zero
-            l_rep, l_der, der = zero, zero, None
-            if len(mem):
-                l_rep = losses.mean_over_valid(loss_as[b:], valid[b:])
-                if cfg.der_on:
-                    r_ids = rows.response_ids[torch.from_numpy(mem - n - e)]
-                    r_val = rows.response_values[torch.from_numpy(mem - n - e)]
-                    o = _stored_logits(model, feats.take(slice(b, None)), logits[b:], cand[b:], r_ids)  # (Bm, W)
-                    r_mask = r_ids >= 0
-                    der = losses.der_loss(o, r_val, r_mask, cfg.eps_d)
-                    l_der = losses.mean_over_valid(der, r_mask.any(1))
-            total_loss = losses.lpl_objective(l_new, l_rep, l_der, l_exp, cfg.lambda_rep, cfg.lambda_der, cfg.lambda_e)
-            opt.zero_grad(set_to_none=True)
-            total_loss.backward()
-            if cfg.grad_clip_norm is not None:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
-            opt.step()
-            sched.step()
-            train_seconds += time.perf_counter() - t0
+    forwarded, passes = 0, 0.0
 
-            g = idx.numpy()
-            la = loss_as.detach().double().numpy()
-            np.add.at(ep_sum, g, la)
-            np.add.at(ep_cnt, g, 1)
-            if der is not None:
-                np.add.at(ep_der, mem, der.detach().double().numpy())
-            step += 1
-            forwarded += len(g)
-            passes += b / max(len(stream), 1)
-            info = {"step": step, "total_steps": total, "epoch": epoch, "lr": lr, "loss": float(total_loss.detach()),
-                    "loss_new": float(l_new.detach()), "loss_replay": float(l_rep.detach()),
-                    "loss_der": float(l_der.detach()), "loss_expert": float(l_exp.detach()),
-                    "samples_per_s": forwarded / max(train_seconds, 1e-9)}
-            history.append(info)
-            if on_progress:
-                on_progress(info)
-            over_time = cfg.time_budget_s is not None and time.perf_counter() - t_start >= cfg.time_budget_s
-            if step >= total or over_time:
-                stop = True
-                break
+    def epoch_rows(epoch: int) -> np.ndarray:
+        ep.update(sum=np.zeros(num_rows), cnt=np.zeros(num_rows, np.int64), der=np.zeros(num_rows))
+        return stream[torch.randperm(len(stream), generator=gen).numpy()]
+
+    def memory_batch() -> np.ndarray:
+        """The next rows of a shuffled cycle over M_r (every memory sample replayed about equally often)."""
+        if not len(mem_rows):
+            return np.zeros(0, np.int64)
+        want = min(cfg.memory_batch, len(mem_rows))
+        if mem_cycle["ptr"] + want > len(mem_cycle["order"]):
+            order = np.concatenate([mem_cycle["order"][mem_cycle["ptr"]:],
+                                    mem_rows[torch.randperm(len(mem_rows), generator=gen).numpy()]])
+            mem_cycle.update(order=_dedupe_head(order, want), ptr=0)
+        lo = mem_cycle["ptr"]
+        mem_cycle["ptr"] = lo + want
+        return mem_cycle["order"][lo:lo + want]
+
+    def batch_loss(main: np.ndarray) -> tuple[torch.Tensor, _BatchTerms]:
+        terms = round_terms(model, rows, main, memory_batch(), n, e, k, cfg, gen)
+        total_loss = losses.lpl_objective(terms.l_new, terms.l_rep, terms.l_der, terms.l_exp,
+                                          cfg.lambda_rep, cfg.lambda_der, cfg.lambda_e)
+        return total_loss, terms
+
+    def after_step(st: loop.Step) -> None:
+        nonlocal forwarded, passes
+        terms: _BatchTerms = st.extra
+        g = terms.idx.numpy()
+        np.add.at(ep["sum"], g, terms.loss_as.detach().double().numpy())
+        np.add.at(ep["cnt"], g, 1)
+        if terms.der is not None:
+            np.add.at(ep["der"], terms.mem, terms.der.detach().double().numpy())
+        forwarded += len(g)
+        passes += len(st.rows) / max(len(stream), 1)
+        info = {"step": st.step, "total_steps": st.total_steps, "epoch": st.epoch, "lr": st.lr,
+                "loss": float(st.loss.detach()), "loss_new": float(terms.l_new.detach()),
+                "loss_replay": float(terms.l_rep.detach()), "loss_der": float(terms.l_der.detach()),
+                "loss_expert": float(terms.l_exp.detach()), "samples_per_s": forwarded / max(st.train_seconds, 1e-9)}
+        history.append(info)
+        if on_progress:
+            on_progress(info)
+
+    def end_epoch(epoch: int, lr: float, stopped: bool) -> None:
+        ep_sum, ep_cnt, ep_der = ep["sum"], ep["cnt"], ep["der"]
         hit = np.flatnonzero(ep_cnt)
         der_mean = np.where((hit >= n + e) & cfg.der_on, ep_der[hit] / ep_cnt[hit], np.nan)
         records.append((hit, ep_cnt[hit], ep_sum[hit] / ep_cnt[hit], der_mean, np.full(len(hit), epoch)))
         seen_sum[hit] += ep_sum[hit] / ep_cnt[hit]  # h averages the epoch means (what sample_losses holds)
         seen_cnt[hit] += 1
-        if stop:
-            break
+
+    stats = loop.optimise(model, cfg, len(stream), lambda s, total: learning_rate(s, total, cfg), epoch_rows,
+                          batch_loss, after_step, end_epoch, t_start)
+    step, train_seconds = stats.steps, stats.train_seconds
     model.eval()
 
     h = np.where(seen_cnt > 0, seen_sum / np.maximum(seen_cnt, 1), np.nan)
@@ -433,10 +454,12 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
     mem_h, mem_v = np.full(mem_size, np.nan), np.zeros(mem_size, np.int64)
     if m:
         mem_h, mem_v = h[n + e:], seen_cnt[n + e:]
-    return RoundTrainResult(model, difficulty, visits, mem_h, mem_v, expert_index, table, history,
-                            passes, step, forwarded / max(train_seconds, 1e-9), step / max(train_seconds, 1e-9),
-                            time.perf_counter() - t_start, int(has_pos[:n].sum()), int(len(mem_rows)),
-                            int(has_pos[n:n + e].sum()))
+    return RoundTrainResult(
+        model=model, difficulty=difficulty, visits=visits, memory_difficulty=mem_h, memory_visits=mem_v,
+        expert_index=expert_index, sample_losses=table, history=history, epochs=passes, steps=step,
+        samples_per_s=forwarded / max(train_seconds, 1e-9), steps_per_s=step / max(train_seconds, 1e-9),
+        seconds=time.perf_counter() - t_start, num_new=int(has_pos[:n].sum()), num_memory=int(len(mem_rows)),
+        num_expert=int(has_pos[n:n + e].sum()))
 
 
 def _dedupe_head(order: np.ndarray, want: int) -> np.ndarray:

@@ -18,6 +18,7 @@ from r2lpl.model import checkpoint as checkpoint_lib
 from r2lpl.model import features as features_lib
 from r2lpl.model import planner as planner_lib
 from r2lpl.sim import planners as planners_lib
+from r2lpl.sim import registry
 
 TOP_N = 32  # anchors kept per step in PolicyOutput (for rollout recording)
 PREFIX = "checkpoint"
@@ -108,5 +109,5 @@ class AnchorPolicy:
 
 
 def register() -> None:
-    """Make ``checkpoint:PATH`` a planner name (sim.planners.make_planner)."""
-    planners_lib.PLANNER_PREFIXES[PREFIX] = AnchorPolicy
+    """Make ``checkpoint:PATH`` a planner name (sim.registry.make_planner)."""
+    registry.PLANNER_PREFIXES[PREFIX] = AnchorPolicy

@@ -13,7 +13,8 @@ kernel (strategy "distance"); a standing-still expert's teacher is the stop anch
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+import typing
+from typing import Literal, Sequence
 
 import numpy as np
 
@@ -23,7 +24,8 @@ from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import scorer as scorer_lib
 from r2lpl.sim import types
 
-STRATEGIES = ("scorer", "distance")
+Strategy = Literal["scorer", "distance"]
+STRATEGIES = typing.get_args(Strategy)
 STAND_STILL_SCORE = 1.0  # y of the stop anchor when the expert stands still (its only positive)
 # The strategy our pretraining uses by default (METHOD.md's code uses "scorer"). Measured with a
 # K = 1024 library built from synth-train: the 128 anchors nearest an expert future span up to

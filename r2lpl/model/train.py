@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import pathlib
 import time
 from typing import Callable
@@ -24,7 +23,7 @@ import torch
 from r2lpl import atomic, jsonable
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import checkpoint as checkpoint_lib
-from r2lpl.model import losses
+from r2lpl.model import loop, losses
 from r2lpl.model import perturb as perturb_lib
 from r2lpl.model import planner as planner_lib
 from r2lpl.model import samples as samples_lib
@@ -240,54 +239,44 @@ def _train(train: samples_lib.SampleSet, val_samples, library, planner_cfg, cfg:
     gen = torch.Generator().manual_seed(cfg.seed)  # shuffling and negatives
     model = planner_lib.AnchorPlanner(planner_cfg, torch.from_numpy(library.poses))
     model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     num, k = train.size, library.size
-    steps_per_epoch = math.ceil(num / cfg.batch_size)
-    total = cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
-    sched = schedule.scheduler(opt, lambda s: learning_rate(s, total, cfg))
     feats = train.features.to_torch()
     tid, tsc = torch.from_numpy(train.target_ids), torch.from_numpy(train.target_scores)
 
-    step, seen, train_seconds = 0, 0, 0.0
+    seen = 0
     step_loss: list[float] = []
+    epoch_losses: list[float] = []
     history: list[dict] = []
-    stop = False
-    for epoch in range(cfg.epochs):
-        perm = torch.randperm(num, generator=gen)
-        epoch_losses = []
-        for lo in range(0, num, cfg.batch_size):
-            t0 = time.perf_counter()
-            lr = sched.get_last_lr()[0]
-            idx = perm[lo:lo + cfg.batch_size]
-            loss, valid = _batch_loss(model, feats, idx, tid, tsc, k, cfg, gen)
-            mean = losses.mean_over_valid(loss, valid)
-            opt.zero_grad(set_to_none=True)
-            mean.backward()
-            if cfg.grad_clip_norm is not None:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
-            opt.step()
-            sched.step()
-            train_seconds += time.perf_counter() - t0
-            step += 1
-            seen += len(idx)
-            value = float(mean.detach())
-            step_loss.append(value)
-            epoch_losses.append(value)
-            if on_progress:
-                on_progress({"step": step, "total_steps": total, "epoch": epoch + 1, "loss": value, "lr": lr,
-                             "samples_per_s": seen / max(train_seconds, 1e-9)})
-            over_time = cfg.time_budget_s is not None and time.perf_counter() - t_start >= cfg.time_budget_s
-            if step >= total or over_time:
-                stop = True
-                break
-        due = stop or epoch + 1 == cfg.epochs or (epoch + 1) % cfg.eval_every_epochs == 0
+
+    def epoch_rows(epoch: int) -> torch.Tensor:
+        epoch_losses.clear()
+        return torch.randperm(num, generator=gen)
+
+    def batch_loss(idx: torch.Tensor) -> tuple[torch.Tensor, None]:
+        loss, valid = _batch_loss(model, feats, idx, tid, tsc, k, cfg, gen)
+        return losses.mean_over_valid(loss, valid), None
+
+    def after_step(s: loop.Step) -> None:
+        nonlocal seen
+        seen += len(s.rows)
+        value = float(s.loss.detach())
+        step_loss.append(value)
+        epoch_losses.append(value)
+        if on_progress:
+            on_progress({"step": s.step, "total_steps": s.total_steps, "epoch": s.epoch + 1, "loss": value,
+                         "lr": s.lr, "samples_per_s": seen / max(s.train_seconds, 1e-9)})
+
+    def end_epoch(epoch: int, lr: float, stopped: bool) -> None:
+        due = stopped or epoch + 1 == cfg.epochs or (epoch + 1) % cfg.eval_every_epochs == 0
         val_loss, val_top1 = (evaluate(model, val_samples, k, cfg)
                               if due and val_samples is not None and val_samples.size else (None, None))
-        history.append({"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(epoch_losses)),
+        history.append({"epoch": epoch + 1, "step": len(step_loss), "train_loss": float(np.mean(epoch_losses)),
                         "val_loss": val_loss, "val_top1": val_top1, "lr": lr,
                         "seconds": time.perf_counter() - t_start})
-        if stop:
-            break
+
+    stats = loop.optimise(model, cfg, num, lambda s, total: learning_rate(s, total, cfg), epoch_rows, batch_loss,
+                          after_step, end_epoch, t_start)
+    step, train_seconds = stats.steps, stats.train_seconds
 
     # top-1 on the training samples (at most TRAIN_TOP1_SAMPLES: a full-K forward each)
     _, train_top1 = evaluate(model, train.take(slice(0, TRAIN_TOP1_SAMPLES)), k, cfg)

@@ -84,10 +84,12 @@ def evaluate(
         help="Also write each scenario's drive as <scenario_id>.mcap here (open in Foxglove).")] = None,
 ) -> None:
     """Closed-loop evaluation of a planner: per-scenario metrics and the benchmark score."""
-    from r2lpl.sim import evaluation, planners, runner
+    from r2lpl.model import policy
+    from r2lpl.sim import evaluation, registry, runner
 
+    policy.register()  # checkpoint:PATH
     try:
-        planners.make_planner(planner)
+        registry.make_planner(planner)
     except (KeyError, ValueError) as e:
         _fail(str(e.args[0] if e.args else e))
     scenario_set = _read_set(scenarios, skip_invalid)
@@ -208,7 +210,7 @@ def render(
     a mined state with its candidates: --mined, or a rollout's failure window: --rollout-strip)."""
     import numpy as np
 
-    from r2lpl.sim import evaluation, planners, render as render_lib, runner
+    from r2lpl.sim import evaluation, registry, render as render_lib, runner
 
     if mined is not None or rollout_strip is not None:
         _render_r2(out, scenarios, scenario_id, mined, row, anchors, rollout_strip)
@@ -234,8 +236,11 @@ def render(
     road_maps = evaluation.road_maps_for(scenario_set)
     drive, label = None, "simulated"
     if rollout:
+        from r2lpl.model import policy
+
+        policy.register()  # checkpoint:PATH
         cfg = runner.SimConfig(controller=controller.value, agents=agents.value)
-        res = runner.simulate(runner.make_batch([scenario], road_maps), planners.make_planner(rollout), cfg)
+        res = runner.simulate(runner.make_batch([scenario], road_maps), registry.make_planner(rollout), cfg)
         sim = res.simulated[0]
         drive = np.stack([res.ego.x[0, 0, sim], res.ego.y[0, 0, sim], res.ego.heading[0, 0, sim]], -1)
         label = f"{rollout} (score {res.metrics.score[0]:.2f})"
@@ -481,7 +486,8 @@ ConfigOpt = Annotated[Optional[pathlib.Path], typer.Option(help="Run config, YAM
 PresetOpt = Annotated[Optional[str], typer.Option(
     help="tiny | cpu | demo | paper (default: the file's, else cpu).")]
 RunOpt = Annotated[str, typer.Option(help="Run id: the store folder the run writes under.")]
-SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override: section.field=value (repeatable).")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help=(
+    "Override: section.field=value (repeatable); `r2lpl config` lists every field, its default and bounds."))]
 DaskOpt = Annotated[Optional[str], typer.Option(help="tcp://HOST:PORT of a Dask scheduler (runner = dask).")]
 
 
@@ -628,6 +634,32 @@ def sql(
     for row in zip(*(col.to_pylist() for col in result.slice(0, max_rows).columns)):
         table.add_row(*(_sql_cell(v) for v in row))
     out_console.print(table)
+
+
+@app.command("config")
+def config_fields(
+    section: Annotated[Optional[str], typer.Argument(help="One section (retrieve, memory, lpl, …); default all.")] = None,
+    markdown: Annotated[bool, typer.Option(help="Print docs/config.md (every section as a Markdown table).")] = False,
+) -> None:
+    """The run config's sections and fields: type, default and description (r2lpl.pipeline.config)."""
+    from rich.markup import escape
+
+    from r2lpl.pipeline import config as config_lib
+
+    if section is not None and section not in config_lib.SECTIONS:
+        _fail(f"section {section!r}: choose one of {', '.join(config_lib.SECTIONS)}")
+    if markdown:
+        typer.echo(config_lib.markdown(), nl=False)
+        return
+    for name, cls in config_lib.SECTIONS.items():
+        if section not in (None, name):
+            continue
+        table = Table(title=f"{name} ({cls.__module__}.{cls.__name__})", title_justify="left")
+        for col in ("field", "type", "default", "description"):
+            table.add_column(col, overflow="fold")
+        for field, type_, default, doc in config_lib.fields_of(cls):
+            table.add_row(*(escape(v) for v in (field, type_, repr(default), doc)))
+        out_console.print(table)
 
 
 def _sql_numeric(t) -> bool:

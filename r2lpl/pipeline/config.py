@@ -1,5 +1,10 @@
 """Run configuration: one pydantic `RunConfig` with a section per stage, presets tiny/cpu/paper.
 
+Each section *is* its stage's config type, defined once beside the rule it configures
+(`r2lpl.configs`): ``retrieve`` is `tasks.retrieve.RetrievalConfig`, ``memory``
+`tasks.memory.MemoryConfig`, ``lpl`` `model.lpl.LPLConfig`, ... Their defaults, bounds and
+descriptions are the sections' (`r2lpl config` prints them; docs/config.md lists them).
+
 Resolution order (later wins): the preset (``cpu`` unless the file or the caller names
 another), the YAML/JSON file, then ``section.field=value`` overrides (values parsed as YAML).
 A bad file or field is refused with one line naming the file and the field
@@ -10,18 +15,24 @@ catalog's ``runs`` table stores and what stage keys hash (each stage its own sec
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import os
 import pathlib
-from typing import Any, ClassVar, Literal, Optional
+from typing import Annotated, Any, ClassVar, Literal, Optional
 
 import pydantic
 import yaml
 
-from r2lpl.model import targets as targets_lib
-from r2lpl.sim import runner as sim_runner
-from r2lpl.sim import types as sim_types
-from r2lpl.sim.synthetic import splits
+from r2lpl import configs
+from r2lpl.model import lpl as lpl_lib
+from r2lpl.tasks import evaluate_stage as evaluate_task
+from r2lpl.tasks import memory as memory_lib
+from r2lpl.tasks import mine as mine_lib
+from r2lpl.tasks import pretrain_stage as pretrain_task
+from r2lpl.tasks import retrieve as retrieve_lib
+from r2lpl.tasks import rollout as rollout_lib
+from r2lpl.tasks import scenarios_stage as scenarios_task
 
 PRESETS = ("tiny", "cpu", "paper", "demo")
 DEFAULT_PRESET = "cpu"
@@ -32,258 +43,75 @@ class ConfigError(ValueError):
     """A configuration a user wrote that cannot be used; the message is one line."""
 
 
-class _Section(pydantic.BaseModel):
-    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
-
-    # Fields that change how fast a stage runs, never what it writes: left out of stage keys.
-    _not_keyed: ClassVar[tuple[str, ...]] = ()
-
-    def key_section(self) -> dict[str, Any]:
-        """This section as the JSON-able dict a stage key hashes."""
-        return self.model_dump(mode="json", exclude=set(self._not_keyed))
-
-
-class ScenariosConfig(_Section):
-    """Which scenario set: a synthetic split (generated, seeded), or a FORMAT.md folder."""
-
-    split: Literal["synth-val", "synth-random", "synth-hard", "synth-train"] = "synth-random"
-    num: Optional[int] = pydantic.Field(1, ge=1, description="scenarios per type; None: the split's")
-    seed: int = pydantic.Field(0, ge=0)
-    scenario_types: Optional[list[str]] = None  # a subset of the 14 (small sets)
-    catalog_seeds: list[int] = list(splits.CATALOG_SEEDS)  # the "cities" maps come from
-    path: Optional[str] = None  # an existing scenario set folder instead of generating
-    workers: int = pydantic.Field(1, ge=1)
-    _not_keyed: ClassVar[tuple[str, ...]] = ("workers",)
-
-    @pydantic.field_validator("scenario_types")
-    @classmethod
-    def _known_types(cls, v: Optional[list[str]]) -> Optional[list[str]]:
-        unknown = sorted(set(v or ()) - set(sim_types.SCENARIO_TYPES))
-        if unknown:
-            raise ValueError(f"unknown scenario types {unknown}")
-        return v
-
-    @property
-    def set_name(self) -> str:
-        """Folder name of the set in the store: the split (and seed), or the source folder's name."""
-        if self.path:
-            return pathlib.Path(self.path).name or "scenarios"
-        return self.split if not self.seed else f"{self.split}-s{self.seed}"
-
-
-class EvaluateConfig(_Section):
-    """Closed-loop evaluation: every planner x agents mode, the set cut into shards."""
-
-    planners: list[str] = ["pdm", "idm"]
-    controller: Literal["lqr", "perfect"] = "lqr"
-    agents: list[Literal["log", "idm"]] = ["log", "idm"]  # log = non-reactive (NR), idm = reactive (R)
-    batch_size: int = pydantic.Field(64, ge=1)  # scenarios simulated in lockstep
-    shards: int = pydantic.Field(4, ge=1)  # units of parallel (and resumable) work per planner x agents
-
-    @pydantic.field_validator("planners", "agents")
-    @classmethod
-    def _non_empty(cls, v: list) -> list:
-        if not v:
-            raise ValueError("must name at least one")
-        return v
-
-    @pydantic.field_validator("controller")
-    @classmethod
-    def _known_controller(cls, v: str) -> str:
-        if v not in sim_runner.CONTROLLERS:
-            raise ValueError(f"choose one of {sim_runner.CONTROLLERS}")
-        return v
-
-
-class PretrainConfig(_Section):
-    """Imitation pretraining of the anchor planner on expert samples (model.train.pretrain)."""
-
-    preset: Literal["tiny", "cpu", "paper"] = "cpu"  # PlannerConfig.preset / PRESET_K
-    scenarios: ScenariosConfig = ScenariosConfig(split="synth-train", num=4)
-    val_fraction: float = pydantic.Field(0.1, ge=0.0, lt=1.0)
-    stride_steps: int = pydantic.Field(5, ge=1)  # expert samples every this many steps
-    # None: the planner preset's schedule (model.train.PRESET_OVERRIDES, as `r2lpl pretrain`)
-    epochs: Optional[int] = pydantic.Field(None, ge=1)
-    batch_size: int = pydantic.Field(64, ge=1)
-    learning_rate: Optional[float] = pydantic.Field(None, gt=0.0)
-    # expert-state targets (METHOD.md §3, model.targets.TargetConfig.strategy); the default and
-    # the measurement behind it: model.targets.PRETRAIN_STRATEGY
-    target_strategy: Literal["scorer", "distance"] = targets_lib.PRETRAIN_STRATEGY
-    seed: int = pydantic.Field(0, ge=0)
-    train: dict[str, Any] = {}  # further model.train.TrainConfig fields, passed through
-    # a trained checkpoint to start from instead of pretraining (its anchor library becomes the
-    # run's; expert samples for the expert mix are still made from `scenarios`): the variants
-    # of one experiment share one base
-    base_checkpoint: Optional[str] = None
-
-
-class LPLConfig(_Section):
-    """Round training by lifelong policy learning (METHOD.md §6; model.lpl.LPLConfig, same names,
-    same defaults). Baselines (METHOD.md §7): R²-style SFT = use_memory, use_der, use_expert_mix
-    all false; expert-log SFT = expert_only; R²LPL without expert mix = use_expert_mix false."""
-
-    lambda_rep: float = pydantic.Field(1.0, ge=0.0)  # λ_rep on E_M L_AS
-    lambda_der: float = pydantic.Field(0.25, ge=0.0)  # λ_DER on E_M L_DER
-    eps_d: float = pydantic.Field(1.0, gt=0.0)  # ε_d of L_DER
-    expert_mix_ratio: float = pydantic.Field(0.25, ge=0.0)  # |D_E^r| / |D_r|
-    lambda_e: float = pydantic.Field(0.25, ge=0.0)  # λ_E on E_DE L_AS
-    expert_cap: int = pydantic.Field(20_000, ge=1)  # at most this many expert samples
-    epochs: int = pydantic.Field(20, ge=1)  # per round
-    batch_size: int = pydantic.Field(24, ge=1)
-    memory_batch_size: Optional[int] = pydantic.Field(None, ge=1)  # None: batch_size (code)
-    lr: float = pydantic.Field(8e-5, gt=0.0)  # AdamW, cosine to min_lr (code)
-    min_lr: float = pydantic.Field(1e-5, ge=0.0)
-    warmup_steps: int = pydantic.Field(0, ge=0)
-    weight_decay: float = pydantic.Field(0.01, ge=0.0)
-    num_candidates: int = pydantic.Field(256, ge=1)
-    num_negatives: int = pydantic.Field(128, ge=0)  # random anchors reserved in C(s)
-    eps: float = pydantic.Field(1.0, gt=0.0)
-    lambda_kl: float = pydantic.Field(0.1, ge=0.0)
-    use_memory: bool = True
-    use_der: bool = True
-    use_expert_mix: bool = True
-    expert_only: bool = False
-    seed: int = pydantic.Field(0, ge=0)  # round r trains with seed + r
-    max_steps: Optional[int] = pydantic.Field(None, ge=1)  # step budget per round (demos)
-    time_budget_s: Optional[float] = pydantic.Field(None, gt=0.0)  # wall-clock budget per round [s]
-    grad_clip_norm: Optional[float] = pydantic.Field(1.0, gt=0.0)
-    torch_threads: int = pydantic.Field(1, ge=1)
-
-
-class MemoryConfig(_Section):
-    """The replay memory update after each round (METHOD.md §6; tasks.memory.MemoryConfig)."""
-
-    capacity: int = pydantic.Field(4096, ge=1)  # C
-    w_failure: float = 1.0  # w_F
-    w_risk: float = 0.8  # w_R
-    w_conflict: float = 0.6  # w_C
-    w_near: float = 0.0  # w_s(near)
-    w_recoverable: float = 0.2  # w_s(recoverable)
-    w_far: float = 0.3  # w_s(far)
-    w_ttc: float = 0.4
-    tau_ttc_s: float = pydantic.Field(1.0, gt=0.0)
-    w_q: float = 0.3
-    tau_q: float = pydantic.Field(0.15, gt=0.0)
-    alpha: float = 1.0  # on N(h)
-    beta: float = 1.0  # on N(u)
-    carry_over: Literal["priority", "difficulty"] = "priority"  # h of an old sample not revisited
-
-
-class RunnerConfig(_Section):
+@configs.stage_config
+class RunnerConfig:
     """Where tasks run: threads, worker processes, or a Dask cluster (local, or an address)."""
 
-    task_runner: TaskRunnerName = "processes"
-    workers: int = pydantic.Field(2, ge=1)
-    dask_address: Optional[str] = None  # tcp://host:port of an existing scheduler
-    _not_keyed: ClassVar[tuple[str, ...]] = ("task_runner", "workers", "dask_address")
+    task_runner: Annotated[TaskRunnerName, configs.field("threads | processes | dask")] = "processes"
+    workers: Annotated[int, configs.field("worker threads, processes or Dask workers", ge=1)] = 2
+    dask_address: Annotated[Optional[str], configs.field("tcp://host:port of an existing Dask scheduler")] = None
+    not_keyed: ClassVar[tuple[str, ...]] = ("task_runner", "workers", "dask_address")
 
-    @pydantic.field_validator("dask_address")
-    @classmethod
-    def _address(cls, v: Optional[str]) -> Optional[str]:
-        if v is not None and "://" not in v:
-            raise ValueError(f"{v!r} is not a scheduler address: use tcp://HOST:PORT")
-        return v
+    def __post_init__(self) -> None:
+        if self.dask_address is not None and "://" not in self.dask_address:
+            raise ValueError(f"{self.dask_address!r} is not a scheduler address: use tcp://HOST:PORT")
 
 
-class RolloutConfig(_Section):
-    """pi_r's closed-loop NR rollout (METHOD.md §4; tasks.rollout.RolloutConfig)."""
-
-    controller: Literal["lqr", "perfect"] = "lqr"
-    batch_size: int = pydantic.Field(64, ge=1)  # scenarios in lockstep, one map per batch
-    # MCAP drive logs under rollout/logs/ (~0.3 s each): none | mined (the scenarios with a mined
-    # frame: the drives worth opening in Foxglove) | all; true/false mean all/none
-    write_logs: Literal["none", "mined", "all"] = "mined"
-    shards: int = pydantic.Field(4, ge=1)  # rollout and retrieval fan out over the same shards
-
-    @pydantic.field_validator("write_logs", mode="before")
-    @classmethod
-    def _switch(cls, v: Any) -> Any:
-        return ("all" if v else "none") if isinstance(v, bool) else v
-
-
-class MineConfig(_Section):
-    """Mistake mining, METHOD.md §4 defaults (tasks.mine.MiningConfig, same fields)."""
-
-    failure_window_steps: int = pydantic.Field(40, ge=0)  # W_F [steps of 0.1 s]
-    risk_window_steps: int = pydantic.Field(10, ge=0)  # W_R
-    conflict_window_steps: int = pydantic.Field(0, ge=0)  # conflict: the event step
-    off_road_failure_m: float = 0.5  # [m] (code)
-    risk_ttc_s: float = 1.0  # [s]
-    expert_wait_speed_mps: float = 0.5
-    policy_moving_speed_mps: float = 1.0
-    lag_progress_m: float = 3.0
-    lag_expert_moving_mps: float = 1.0
-    flag_ahead: bool = False  # (code) also flag being ahead of the expert
-    ahead_progress_m: float = 2.0
+# METHOD.md §7: the baselines and ablations, each as the values it sets in the stage sections
+# (applied after the preset, before the file and the overrides, so either can still change a
+# field). The one table of variants: `Variant` (the config's choices, the CLI's) derives from it.
+_NO_LPL = {"use_memory": False, "use_der": False, "use_expert_mix": False}
+VARIANTS: dict[str, dict[str, Any]] = {
+    "r2lpl": {"retrieve": {"mode": "r2"}},  # R²LPL full: R² targets, memory + DER, expert mix
+    "r2lpl-no-expert": {"retrieve": {"mode": "r2"}, "lpl": {"use_expert_mix": False}},
+    "r2-sft": {"retrieve": {"mode": "r2"}, "lpl": _NO_LPL},  # R² targets only: no memory, no DER, no expert mix
+    "road-sft": {"retrieve": {"mode": "road"}, "lpl": _NO_LPL},  # the log re-anchored at rollout states
+    # expert-log SFT: one round of fine-tuning on the expert states of the rounds' own scenario
+    # set only (stage `expert-samples`); the round skips rollout, mining, retrieval and memory
+    "expert-sft": {"lpl": {"expert_only": True}, "rocl": {"rounds": 1}},
+}
+Variant = Literal[tuple(VARIANTS)]  # type: ignore[valid-type]
 
 
-class RetrieveConfig(_Section):
-    """Corrective-target retrieval, METHOD.md §5 defaults (tasks.retrieve.RetrievalConfig, same
-    fields; ``scorer`` passes sim.scorer.ScorerConfig fields through)."""
-
-    mode: Literal["r2", "road"] = "r2"  # road: RoaD-style targets (the log re-anchored), the ablation
-    near_position_m: float = 1.0
-    near_heading_deg: float = 15.0
-    near_speed_mps: float = 2.0
-    recoverable_position_m: float = 5.0
-    recoverable_heading_deg: float = 45.0
-    max_candidates: int = pydantic.Field(1024, ge=1)
-    route_distance_m: float = 6.0
-    route_heading_deg: float = 60.0
-    drivable_margin_m: float = 0.0
-    controller: Literal["lqr-batch", "lqr", "none"] = "lqr-batch"
-    scorer: dict[str, Any] = {}
-    ref_distance_scale_m: float = 1.75
-    ref_heading_scale_rad: float = 0.25
-    alpha_shape: float = 0.2
-    alpha_progress: float = 1.0
-    alpha_heading: float = 1.0
-    alpha_speed: float = 0.2
-    progress_floor_m: float = 2.0
-    weights_near: tuple[float, float, float] = (0.10, 0.10, 0.80)
-    weights_recoverable: tuple[float, float, float] = (0.65, 0.30, 0.05)
-    weights_far: tuple[float, float, float] = (0.80, 0.20, 0.00)
-    near_gate_margin: float = 0.05
-    near_gate_min: float = 0.75
-    top_k: int = pydantic.Field(256, ge=1)
-    road_num_nearest: int = pydantic.Field(128, ge=1)
-    road_temperature_m: float = 1.0
-
-
-VARIANTS = ("r2lpl", "r2lpl-no-expert", "r2-sft", "road-sft", "expert-sft")
-
-
-class RoclConfig(_Section):
+@configs.stage_config
+class RoclConfig:
     """ROCL rounds (METHOD.md §6-7): how many, which variant of the method, what is evaluated.
 
     The rounds roll out on the run's scenario set (section ``scenarios``); after each round the
     new policy is evaluated (closed loop, ``evaluate.agents`` protocols) on that set and on every
     set of ``splits``. ``variant`` picks METHOD.md §7's baselines and ablations: it sets fields
-    of the rollout/mine/retrieve/lpl/memory sections (VARIANT_VALUES), which a file or an
-    override may still change.
+    of the rollout/mine/retrieve/lpl/memory sections (VARIANTS), which a file or an override
+    may still change.
     """
 
-    rounds: int = pydantic.Field(5, ge=1)  # R of the `loop` deployment (the paper: 5)
-    variant: Literal["r2lpl", "r2lpl-no-expert", "r2-sft", "road-sft", "expert-sft"] = "r2lpl"
-    splits: list[ScenariosConfig] = []  # evaluated every round besides the rounds' own set
-    expert_planner: str = "log-replay"  # the logged expert: the round curve's dashed line
-    evaluate_base: bool = True  # round 1 also evaluates pi_0 and the expert (stored as round 0)
+    rounds: Annotated[int, configs.field("R of the `loop` deployment (the paper: 5)", ge=1)] = 5
+    variant: Annotated[Variant, configs.field("METHOD.md §7 variant: the section values of VARIANTS")] = "r2lpl"
+    splits: Annotated[list[scenarios_task.ScenariosConfig], configs.field(
+        "sets evaluated every round besides the rounds' own set")] = dataclasses.field(default_factory=list)
+    expert_planner: Annotated[str, configs.field("the logged expert: the round curve's dashed line")] = "log-replay"
+    evaluate_base: Annotated[bool, configs.field(
+        "round 1 also evaluates pi_0 and the expert (stored as round 0)")] = True
 
 
-class RunConfig(_Section):
-    """Everything one run needs, by stage."""
+class RunConfig(pydantic.BaseModel):
+    """Everything one run needs, by stage: each section is the stage's own config type."""
+
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
 
     preset: Literal["tiny", "cpu", "paper", "demo"] = DEFAULT_PRESET
-    scenarios: ScenariosConfig = ScenariosConfig()
-    evaluate: EvaluateConfig = EvaluateConfig()
-    pretrain: PretrainConfig = PretrainConfig()
-    lpl: LPLConfig = LPLConfig()
-    memory: MemoryConfig = MemoryConfig()
+    scenarios: scenarios_task.ScenariosConfig = scenarios_task.ScenariosConfig()
+    evaluate: evaluate_task.EvaluateConfig = evaluate_task.EvaluateConfig()
+    pretrain: pretrain_task.PretrainConfig = pretrain_task.PretrainConfig()
+    lpl: lpl_lib.LPLConfig = lpl_lib.LPLConfig()
+    memory: memory_lib.MemoryConfig = memory_lib.MemoryConfig()
     runner: RunnerConfig = RunnerConfig()
     rocl: RoclConfig = RoclConfig()
-    rollout: RolloutConfig = RolloutConfig()
-    mine: MineConfig = MineConfig()
-    retrieve: RetrieveConfig = RetrieveConfig()
+    rollout: rollout_lib.RolloutConfig = rollout_lib.RolloutConfig()
+    mine: mine_lib.MiningConfig = mine_lib.MiningConfig()
+    retrieve: retrieve_lib.RetrievalConfig = retrieve_lib.RetrievalConfig()
+
+
+SECTIONS: dict[str, type] = {name: f.annotation for name, f in RunConfig.model_fields.items() if name != "preset"}
 
 
 _PRESET_VALUES: dict[str, dict[str, Any]] = {
@@ -309,7 +137,6 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         # 6-13 steps/s (batch 24 + memory batch 24, cpu planner) measured on a loaded 2-core machine:
         # the step cap bounds a round at ~1.5-3 min (20 epochs of a few hundred targets fit under it)
         "lpl": {"epochs": 20, "max_steps": 1000},
-        "memory": {"capacity": 4096},
         "runner": {"task_runner": "processes", "workers": 2},
         "rocl": {"rounds": 3},
     },
@@ -341,25 +168,11 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     },
 }
 
-# METHOD.md §7: the baselines and ablations as values of the stage sections (applied after the
-# preset, before the file and the overrides, so either can still change a field).
-_NO_LPL = {"use_memory": False, "use_der": False, "use_expert_mix": False}
-VARIANT_VALUES: dict[str, dict[str, Any]] = {
-    "r2lpl": {"retrieve": {"mode": "r2"}},  # R²LPL full: R² targets, memory + DER, expert mix
-    "r2lpl-no-expert": {"retrieve": {"mode": "r2"}, "lpl": {"use_expert_mix": False}},
-    "r2-sft": {"retrieve": {"mode": "r2"}, "lpl": _NO_LPL},  # R² targets only: no memory, no DER, no expert mix
-    "road-sft": {"retrieve": {"mode": "road"}, "lpl": _NO_LPL},  # the log re-anchored at rollout states
-    # expert-log SFT: one round of fine-tuning on the expert states of the rounds' own scenario
-    # set only (stage `expert-samples`); the round skips rollout, mining, retrieval and memory
-    "expert-sft": {"lpl": {"expert_only": True}, "rocl": {"rounds": 1}},
-}
-
-
 def variant_values(name: str) -> dict[str, Any]:
     """The section values of a METHOD.md §7 variant."""
-    if name not in VARIANT_VALUES:
-        raise ConfigError(f"field 'rocl.variant': choose one of {', '.join(VARIANTS)}, got {name!r}")
-    return copy.deepcopy(VARIANT_VALUES[name])
+    if name not in VARIANTS:
+        raise ConfigError(f"field 'rocl.variant': unknown variant {name!r}: choose one of {', '.join(VARIANTS)}")
+    return copy.deepcopy(VARIANTS[name])
 
 
 def preset_values(name: str) -> dict[str, Any]:
@@ -413,14 +226,17 @@ def parse_overrides(overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
     return out
 
 
+_NO_INPUT = ("extra_forbidden", "unexpected_keyword_argument", "missing")
+
+
 def _one_line(err: pydantic.ValidationError, source: str) -> str:
     e = err.errors()[0]
     field = ".".join(str(p) for p in e["loc"]) or "(top level)"
     msg = e["msg"]
-    if e["type"] == "extra_forbidden":
+    if e["type"] in ("extra_forbidden", "unexpected_keyword_argument"):
         msg = "unknown field (check the spelling; see r2lpl.pipeline.config)"
     more = f" (and {len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
-    got = f", got {e['input']!r}" if e["type"] not in ("extra_forbidden", "missing") and not isinstance(
+    got = f", got {e['input']!r}" if e["type"] not in _NO_INPUT and not isinstance(
         e.get("input"), dict) else ""
     return f"{source}: field {field!r}: {msg}{got}{more}"
 
@@ -494,3 +310,30 @@ def check_inputs(cfg: RunConfig) -> None:
 def config_json(cfg: RunConfig) -> dict[str, Any]:
     """The resolved config as stored with the run (catalog ``runs`` table)."""
     return cfg.model_dump(mode="json")
+
+
+def section_of(name: str, stored: dict[str, Any] | None) -> Any:
+    """Section ``name`` of a stored run config (`config_json`), as its config type; fields the
+    stored JSON lacks take their defaults."""
+    return pydantic.TypeAdapter(SECTIONS[name]).validate_python(stored or {})
+
+
+def fields_of(cls: type) -> list[tuple[str, str, Any, str]]:
+    """(field, type, default, description) of a section's config type (`configs.describe`)."""
+    return configs.describe(cls)
+
+
+def markdown() -> str:
+    """docs/config.md: every section of RunConfig as a table of its fields (`r2lpl config --markdown`)."""
+    out = ["# Run config", "",
+           "Generated by `r2lpl config --markdown` from the config types themselves (each defined once,",
+           "beside its stage's rule); set a field with a YAML/JSON file or `--set section.field=value`.", ""]
+    for name, cls in SECTIONS.items():
+        doc = (cls.__doc__ or "").strip().splitlines()[0]
+        out += [f"## `{name}` — `{cls.__module__}.{cls.__name__}`", "", doc, "",
+                "| field | type | default | description |", "|---|---|---|---|"]
+        for field, type_, default, text in fields_of(cls):
+            cell = lambda v: str(v).replace("|", "\\|")  # noqa: E731
+            out.append(f"| `{field}` | {cell(type_)} | `{cell(repr(default))}` | {cell(text)} |")
+        out.append("")
+    return "\n".join(out)

@@ -13,6 +13,7 @@ Task runs in other processes (worker processes, Dask workers) report to the flow
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from typing import Iterator, Optional
 
 import pydantic
@@ -24,14 +25,14 @@ from r2lpl.pipeline import config as config_lib
 from r2lpl.pipeline import servers
 from r2lpl.storage import resume
 from r2lpl.tasks import common
-from r2lpl.tasks import evaluate as evaluate_tasks
-from r2lpl.tasks import memory as memory_tasks
-from r2lpl.tasks import mine as mine_tasks
-from r2lpl.tasks import pretrain as pretrain_tasks
+from r2lpl.tasks import evaluate_stage as evaluate_tasks
+from r2lpl.tasks import memory_stage as memory_tasks
+from r2lpl.tasks import mine_stage as mine_tasks
+from r2lpl.tasks import pretrain_stage as pretrain_tasks
 from r2lpl.tasks import retrieve_stage as retrieve_tasks
-from r2lpl.tasks import rollout as rollout_tasks
-from r2lpl.tasks import scenarios as scenarios_tasks
-from r2lpl.tasks import train as train_tasks
+from r2lpl.tasks import rollout_stage as rollout_tasks
+from r2lpl.tasks import scenarios_stage as scenarios_tasks
+from r2lpl.tasks import train_stage as train_tasks
 
 
 # Flows called from Python with no PREFECT_API_URL run on Prefect's own temporary server, which
@@ -110,7 +111,7 @@ def scenarios_stages(root: str, run: str, cfg: config_lib.RunConfig) -> scenario
 @flow(name="evaluate-stages")
 def evaluate_stages(root: str, run: str, round_: int, cfg: config_lib.RunConfig) -> evaluate_tasks.EvaluationRef:
     scen = scenarios_tasks.scenarios_task(root, run, cfg.scenarios)
-    shards = evaluate_tasks.plan_shards_task(root, scen, cfg.evaluate.shards)
+    shards = scenarios_tasks.plan_shards_task(root, scen, cfg.evaluate.shards)
     work = [(case, shard) for case in evaluate_tasks.cases(cfg.evaluate) for shard in shards]
     futures = evaluate_tasks.evaluate_shard_task.map(
         unmapped(root), unmapped(run), unmapped(round_), unmapped(scen),
@@ -254,11 +255,11 @@ def submit_evaluation(root: str, run: str, round_: int, cfg: config_lib.RunConfi
     """Submit the closed-loop evaluation of a checkpoint (and other planners) on the rounds' set and
     every `rocl.splits` set: every evaluate shard future, with what merging them needs."""
     policy = _policy(root, checkpoint)
-    ev_cfg = cfg.evaluate.model_copy(update={"planners": [policy, *extra_planners]})
+    ev_cfg = dataclasses.replace(cfg.evaluate, planners=[policy, *extra_planners])
     submitted = []
     for split_cfg in [cfg.scenarios, *cfg.rocl.splits]:
         scen = scenarios_tasks.scenarios_task(root, run, split_cfg)
-        shards = evaluate_tasks.plan_shards_task(root, scen, ev_cfg.shards)
+        shards = scenarios_tasks.plan_shards_task(root, scen, ev_cfg.shards)
         work = [(case, shard) for case in evaluate_tasks.cases(ev_cfg) for shard in shards]
         futures = evaluate_tasks.evaluate_shard_task.map(
             unmapped(root), unmapped(run), unmapped(round_), unmapped(scen),
@@ -294,11 +295,11 @@ def rocl_round_stages(root: str, run: str, round_: int, cfg: config_lib.RunConfi
     rollouts, mined, targets, memory = [], None, [], None
     if not cfg.lpl.expert_only:  # expert-log SFT (METHOD.md §7) learns from the logs alone: no stages 1-3, 5
         # 1. rollout pi_r closed loop (NR) on the set, sharded
-        shards = evaluate_tasks.plan_shards_task(root, scen, cfg.rollout.shards)
+        shards = scenarios_tasks.plan_shards_task(root, scen, cfg.rollout.shards)
         rollouts = common.resolve_all(
             rollout_tasks.rollout_shard_task.map(unmapped(root), unmapped(run), unmapped(round_), unmapped(scen),
                                                  shard=shards, checkpoint=unmapped(inputs.checkpoint),
-                                                 cfg_section=unmapped(cfg.rollout)),
+                                                 cfg=unmapped(cfg.rollout)),
             [f"rollout shard {s.index + 1} of {s.count}" for s in shards], f"round {round_} rollout shards")
         # 2. mine the states that led to mistakes
         mined = mine_tasks.mine_task(root, run, round_, rollouts, cfg.mine)
@@ -307,7 +308,7 @@ def rocl_round_stages(root: str, run: str, round_: int, cfg: config_lib.RunConfi
             retrieve_tasks.retrieve_shard_task.map(unmapped(root), unmapped(run), unmapped(round_), unmapped(scen),
                                                    mined=unmapped(mined), rollouts=unmapped(rollouts), shard=shards,
                                                    checkpoint=unmapped(inputs.checkpoint),
-                                                   cfg_section=unmapped(cfg.retrieve)),
+                                                   cfg=unmapped(cfg.retrieve)),
             [f"retrieve shard {s.index + 1} of {s.count}" for s in shards], f"round {round_} retrieve shards")
     # 4. train pi_{r+1} on D_r, replaying M_r (and mixing in expert samples); expert-log SFT
     #    trains on the expert states of the rounds' own set instead

@@ -300,7 +300,7 @@ def scenario_pictures(cat, run: str, info: RunInfo, worst: list[dict]) -> tuple[
     from r2lpl.model import anchors as anchors_lib
     from r2lpl.sim import evaluation, types
     from r2lpl.sim import format as fmt
-    from r2lpl.tasks import retrieve_stage
+    from r2lpl.pipeline import config as config_lib
 
     folder = rows(cat, "SELECT path FROM artifacts WHERE run = $run AND stage = 'scenarios' AND shard = $set "
                        "AND name = 'scenarios' ORDER BY id DESC LIMIT 1", run=run, set=info.rounds_set)
@@ -310,7 +310,7 @@ def scenario_pictures(cat, run: str, info: RunInfo, worst: list[dict]) -> tuple[
         return [], f"run {run!r} has no scenario set {info.rounds_set!r} or anchor library in the catalog"
     full = fmt.read_scenario_set(cat.root / pathlib.PurePosixPath(folder[0]["path"]).parent)[0]
     lib = anchors_lib.load_library(cat.root / library[0]["path"])
-    retrieve_cfg = retrieve_stage.retrieval_config(info.config.get("retrieve"))
+    retrieve_cfg = config_lib.section_of("retrieve", info.config.get("retrieve"))
     out = []
     with tempfile.TemporaryDirectory(prefix="r2lpl-report-") as tmp:
         for i, w in enumerate(worst):

@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 from r2lpl import atomic, parallel
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import metrics as metrics_lib
-from r2lpl.sim import planners as planners_lib
+from r2lpl.sim import registry
 from r2lpl.sim import runner, types
 
 DEFAULT_BATCH_SIZE = 64
@@ -83,7 +83,7 @@ def summarise(table: pa.Table) -> dict:
 def _simulate_chunk(scenarios: list[types.Scenario], maps: dict[str, types.MapData],
                     planner_name: str, cfg: runner.SimConfig, mcap_dir: str | None = None) -> pa.Table:
     road_maps = road_maps_for(types.ScenarioSet(scenarios, maps))
-    planner = planners_lib.make_planner(planner_name)
+    planner = registry.make_planner(planner_name)
     res = runner.simulate(runner.make_batch(scenarios, road_maps), planner, cfg)
     if mcap_dir is not None:  # written here, inside the worker: results never cross processes
         from r2lpl.sim import mcap_export
@@ -103,7 +103,7 @@ def evaluate_set(scenario_set: types.ScenarioSet, planner_name: str,
     batches run in worker processes. With ``mcap_dir`` every scenario's drive (plans
     recorded) is written there as ``<scenario_id>.mcap`` (sim.mcap_export).
     """
-    planners_lib.make_planner(planner_name)  # fail fast on a bad name, before any work
+    registry.make_planner(planner_name)  # fail fast on a bad name, before any work
     if mcap_dir is not None:
         mcap_dir = str(mcap_dir)
         cfg = dataclasses.replace(cfg, record_plans=True)

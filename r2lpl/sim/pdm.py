@@ -446,6 +446,6 @@ class PDMPlanner:
 
 
 def register(planners_registry: dict[str, Callable[[], Any]]) -> None:
-    """Add ``pdm`` and ``pdm-privileged`` to a planner registry (planners.PLANNERS)."""
+    """Add ``pdm`` and ``pdm-privileged`` to a planner registry (registry.PLANNERS)."""
     planners_registry["pdm"] = lambda: PDMPlanner(PDMConfig(), privileged=False)
     planners_registry["pdm-privileged"] = lambda: PDMPlanner(PDMConfig(), privileged=True)

@@ -10,8 +10,8 @@ rear-axle poses. Built-ins:
 - ``idm``: the devkit's IDMPlanner — the route centreline from the ego's projected position with
   an IDM speed profile behind the nearest object on the route corridor, stopping for red
   connectors on the route (`paths.corridor_leaders`, the same query as the reactive agents).
-`make_planner(name)` builds one from `PLANNERS` or, for ``prefix:ARG`` names, `PLANNER_PREFIXES`
-(other modules register e.g. ``checkpoint``).
+`registry.make_planner(name)` builds one by name (these, ``pdm``, and ``prefix:ARG`` names such as
+``checkpoint:PATH`` that the program using them registers).
 
 Differences of ``idm`` from the devkit (abstract_idm_planner.py, idm_planner.yaml), on purpose:
 - the leader moves at its current speed along the route during the 8 s rollout (the devkit
@@ -35,8 +35,7 @@ Differences of ``idm`` from the devkit (abstract_idm_planner.py, idm_planner.yam
 from __future__ import annotations
 
 import dataclasses
-import importlib
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -328,26 +327,3 @@ class IDMPlanner:
         pose = path.pose_at(rows, progress)
         plan = PlannedTrajectory(_center_to_rear(pose[..., 0], pose[..., 1], pose[..., 2]), self.times_s.copy())
         return with_pose_now(plan, st)  # as pdm: a pose now on the route, so the tracker steers back to it
-
-
-PLANNERS: dict[str, Callable[[], Planner]] = {
-    LogReplayPlanner.name: LogReplayPlanner,
-    ConstantVelocityPlanner.name: ConstantVelocityPlanner,
-    IDMPlanner.name: IDMPlanner,
-}
-# "prefix:ARG" planners, e.g. "checkpoint:PATH"; registered by the modules that provide them.
-PLANNER_PREFIXES: dict[str, Callable[[str], Planner]] = {}
-
-
-def make_planner(name: str) -> Planner:
-    """A planner by registry name, or ``prefix:ARG`` through PLANNER_PREFIXES."""
-    # Planners built on this module register themselves; imported here to avoid a cycle.
-    importlib.import_module("r2lpl.sim.pdm").register(PLANNERS)
-    importlib.import_module("r2lpl.model.policy").register()  # checkpoint:PATH
-    if name in PLANNERS:
-        return PLANNERS[name]()
-    prefix, sep, arg = name.partition(":")
-    if sep and prefix in PLANNER_PREFIXES:
-        return PLANNER_PREFIXES[prefix](arg)
-    known = sorted(PLANNERS) + [f"{p}:ARG" for p in sorted(PLANNER_PREFIXES)]
-    raise ValueError(f"unknown planner {name!r}: choose one of {', '.join(known)}")

@@ -15,7 +15,8 @@ After the loop every metric is computed over the whole batch at once (`metrics`)
 from __future__ import annotations
 
 import dataclasses
-from typing import Iterator, Sequence
+import typing
+from typing import Iterator, Literal, Sequence
 
 import numpy as np
 
@@ -26,8 +27,10 @@ from r2lpl.sim import metrics as metrics_lib
 from r2lpl.sim import planners as planners_lib
 from r2lpl.sim import types
 
-CONTROLLERS = ("lqr", "perfect")
-AGENT_MODES = ("log", "idm")
+Controller = Literal["lqr", "perfect"]  # the ego tracker: LQR, or the plan executed as planned
+AgentMode = Literal["log", "idm"]  # log = non-reactive (NR), idm = reactive (R)
+CONTROLLERS = typing.get_args(Controller)
+AGENT_MODES = typing.get_args(AgentMode)
 HISTORY_STEPS = 20  # 2 s at 0.1 s, plus the current step
 PRIVILEGED_FUTURE_STEPS = 81  # 8 s of logged futures for privileged planners (index 0 = now)
 

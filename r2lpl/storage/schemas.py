@@ -13,6 +13,7 @@ they agree with ``r2lpl.sim.evaluation.METRICS_SCHEMA``.
 
 from __future__ import annotations
 
+import numpy as np
 import pyarrow as pa
 
 SCHEMA_VERSION = "1"
@@ -299,3 +300,8 @@ def conform(table: str, data: pa.Table) -> pa.Table:
         except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as e:
             raise SchemaError(f"table {table}: column {field.name} ({col.type}) cannot be cast to {field.type}: {e}") from e
     return pa.Table.from_arrays(columns, schema=schema)
+
+
+def nullable(values: np.ndarray, null: np.ndarray, type_: pa.DataType) -> pa.Array:
+    """An Arrow column of ``values`` (N,) with nulls where ``null`` (N,)."""
+    return pa.array(np.where(null, 0, values), type=type_, mask=np.asarray(null, bool))

@@ -20,6 +20,7 @@ import pathlib
 import time
 from typing import Callable, Iterable, Sequence
 
+import numpy as np
 import pydantic
 
 from r2lpl.storage import catalog as catalog_lib
@@ -288,3 +289,33 @@ class StageFailed(RuntimeError):
         stage = failed_stage(e)
         where = f"stage {stage!r}" if stage else f"flow {flow_name!r}"
         return cls(f"{where} failed: {one_line(e)}", stage)
+
+
+# ----------------------------------------------------------------------------- shards (rollout, retrieve, evaluate)
+
+
+class Shard(pydantic.BaseModel):
+    """A fixed slice of the set: shard ``index`` of ``count``, its scenario ids in order."""
+
+    model_config = pydantic.ConfigDict(frozen=True)
+
+    index: int
+    count: int
+    scenario_ids: tuple[str, ...]
+
+    @property
+    def sha256(self) -> str:
+        return digest(self.scenario_ids)
+
+
+def plan_shards(index: Sequence[tuple[str, str]], count: int) -> list[Shard]:
+    """Scenarios sorted by (map_id, scenario_id), cut into ``count`` contiguous near-equal shards
+    (fewer if the set is smaller); depends on the set and ``count`` only."""
+    ids = [sid for _, sid in sorted(index)]
+    parts = [p for p in np.array_split(np.arange(len(ids)), max(1, min(count, len(ids)))) if len(p)]
+    return [Shard(index=i, count=len(parts), scenario_ids=tuple(ids[j] for j in p)) for i, p in enumerate(parts)]
+
+
+def shard_tag(set_name: str, shard: Shard) -> str:
+    """``<set>.<index>``: the file-name tag of a rollout or retrieve shard."""
+    return f"{set_name}.{shard.index:03d}"

@@ -28,62 +28,43 @@ What we do where METHOD.md leaves room (each also said where it happens):
 - The stored response u_x is the sample's retrieved scores over its stored anchors (code),
   i.e. the memory row's target_ids / target_scores.
 
-The thin stage `memory_update_task` (bottom) reads the previous memory, the round's targets
-and the train stage's sample losses, and writes ``memory/memory.parquet`` (the ``memory``
-table) and ``memory/samples.npz`` (the memory's SampleSet; table row i is sample row i).
+Pure functions, no Prefect: the resumable task is `memory_stage.memory_update_task`.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import posixpath
-import re
-from typing import TYPE_CHECKING, Mapping, Sequence
+from typing import Annotated, Literal, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
-from prefect import task
-from prefect.cache_policies import NO_CACHE
 
+from r2lpl import configs
 from r2lpl.model import samples as samples_lib
 from r2lpl.storage import schemas
-from r2lpl.tasks import common
-
-if TYPE_CHECKING:
-    from r2lpl.pipeline import config as config_lib
 
 REASON_ORDER = schemas.REASONS  # failure > risk > conflict
 NO_REASON = "none"  # primary reason of a sample with no reason (not expected from mining)
-CARRY_OVER = ("priority", "difficulty")
 
 
-@dataclasses.dataclass(frozen=True)
+@configs.stage_config
 class MemoryConfig:
     """METHOD.md §6 memory numbers (code) as defaults."""
 
-    capacity: int = 4096  # C
-    w_failure: float = 1.0  # w_F
-    w_risk: float = 0.8  # w_R
-    w_conflict: float = 0.6  # w_C
-    w_near: float = 0.0  # w_s(near)
-    w_recoverable: float = 0.2  # w_s(recoverable)
-    w_far: float = 0.3  # w_s(far)
-    w_ttc: float = 0.4
-    tau_ttc_s: float = 1.0  # [s]
-    w_q: float = 0.3
-    tau_q: float = 0.15
-    alpha: float = 1.0  # on N(h)
-    beta: float = 1.0  # on N(u)
-    carry_over: str = "priority"  # h of an old sample not revisited: its stored priority (METHOD.md) | difficulty
-
-    def __post_init__(self) -> None:
-        if self.capacity < 1:
-            raise ValueError(f"memory config: capacity must be at least 1, got {self.capacity}")
-        if self.tau_ttc_s <= 0 or self.tau_q <= 0:
-            raise ValueError(f"memory config: tau_ttc_s and tau_q must be > 0, got {self.tau_ttc_s}, {self.tau_q}")
-        if self.carry_over not in CARRY_OVER:
-            raise ValueError(f"memory config: carry_over {self.carry_over!r}: choose one of {CARRY_OVER}")
+    capacity: Annotated[int, configs.field("C: samples the memory keeps", ge=1)] = 4096
+    w_failure: Annotated[float, configs.field("w_F: utility of a failure reason")] = 1.0
+    w_risk: Annotated[float, configs.field("w_R: utility of a risk reason")] = 0.8
+    w_conflict: Annotated[float, configs.field("w_C: utility of a conflict reason")] = 0.6
+    w_near: Annotated[float, configs.field("w_s(near): utility of a near state")] = 0.0
+    w_recoverable: Annotated[float, configs.field("w_s(recoverable)")] = 0.2
+    w_far: Annotated[float, configs.field("w_s(far)")] = 0.3
+    w_ttc: Annotated[float, configs.field("w_ttc on [1 - TTC / tau_ttc]_+")] = 0.4
+    tau_ttc_s: Annotated[float, configs.field("[s] tau_ttc", gt=0.0)] = 1.0
+    w_q: Annotated[float, configs.field("w_q on [1 - y* / tau_q]_+")] = 0.3
+    tau_q: Annotated[float, configs.field("tau_q", gt=0.0)] = 0.15
+    alpha: Annotated[float, configs.field("alpha on N(h) in the priority")] = 1.0
+    beta: Annotated[float, configs.field("beta on N(u) in the priority")] = 1.0
+    carry_over: Annotated[Literal["priority", "difficulty"], configs.field(
+        "h of an old sample not revisited: its stored priority (METHOD.md) | its stored difficulty")] = "priority"
 
     def reason_weight(self, reason: str) -> float:
         return {"failure": self.w_failure, "risk": self.w_risk, "conflict": self.w_conflict}[reason]
@@ -210,7 +191,7 @@ def pool_difficulty(is_new: np.ndarray, measured: np.ndarray, stored_priority: n
 # ----------------------------------------------------------------------------- the update
 
 # Columns a pool row carries from the targets (new) or memory (old) table.
-_CARRIED = ("sample_id", "scenario_id", "scenario_type", "step", "reasons", "state_class", "min_ttc_s",
+CARRIED = ("sample_id", "scenario_id", "scenario_type", "step", "reasons", "state_class", "min_ttc_s",
             "target_ids", "target_scores", "best_score")
 
 
@@ -220,7 +201,7 @@ def update_memory(previous: tuple[pa.Table, samples_lib.SampleSet] | None,
                   ) -> tuple[pa.Table, samples_lib.SampleSet]:
     """METHOD.md §6 memory update: M_{r+1} from M_r = ``previous`` (memory table, its SampleSet:
     table row i <-> sample row sample_index) and D_r = ``new`` (targets rows with the columns
-    of _CARRIED, row i <-> sample row i; discarded frames already left out), given the h(x)
+    of CARRIED, row i <-> sample row i; discarded frames already left out), given the h(x)
     measured in round ``round_``'s training (``difficulty`` by sample id).
 
     Returns (the ``memory`` table, schema order, row i <-> row i of the memory SampleSet, with
@@ -230,7 +211,7 @@ def update_memory(previous: tuple[pa.Table, samples_lib.SampleSet] | None,
     new_table, new_samples = new
     if new_table.num_rows != new_samples.size:
         raise ValueError(f"memory update: {new_table.num_rows} target rows but {new_samples.size} samples")
-    new_rows = new_table.select(list(_CARRIED)).to_pylist()
+    new_rows = new_table.select(list(CARRIED)).to_pylist()
     new_ids = {r["sample_id"] for r in new_rows}
     if len(new_ids) != len(new_rows):
         raise ValueError("memory update: the round's targets repeat a sample_id; ids must be unique")
@@ -263,7 +244,7 @@ def update_memory(previous: tuple[pa.Table, samples_lib.SampleSet] | None,
     for j, i in enumerate(kept.tolist()):
         r = pool_rows[i]
         out_rows.append({
-            **{k: r[k] for k in _CARRIED}, "source_round": int(r["source_round"]),
+            **{k: r[k] for k in CARRIED}, "source_round": int(r["source_round"]),
             "sample_path": samples_path, "sample_index": j, "primary_reason": primary_reason(r["reasons"] or []),
             "difficulty": float(h[i]), "revisited": bool(np.isfinite(measured[i])), "utility": float(u[i]),
             "priority": float(rho[i]), "bucket": buckets[i]})
@@ -287,161 +268,6 @@ def memory_response(table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
     return out_ids, out_val
 
 
-# ============================================================================= the stage
-
-STAGE = "memory"
-_TARGETS_FILE = re.compile(r"^targets(-[^/]*)?\.parquet$")
-_LOSSES_FILE = re.compile(r"^sample_losses(-[^/]*)?\.parquet$")
-TRAIN_LOSS_SOURCES = ("new", "memory")  # sample_losses rows that measure h(x)
-
-
-def memory_config(section: "config_lib.MemoryConfig | Mapping | None") -> MemoryConfig:
-    """MemoryConfig from the run config's ``memory`` section (its fields of the same names)."""
-    if section is None:
-        return MemoryConfig()
-    values = section.key_section() if hasattr(section, "key_section") else dict(section)
-    names = {f.name for f in dataclasses.fields(MemoryConfig)}
-    return MemoryConfig(**{k: v for k, v in values.items() if k in names})
-
-
-def _section_dict(section) -> dict:
-    if section is None:
-        return {}
-    return section.key_section() if hasattr(section, "key_section") else dict(section)
-
-
-def memory_refs(memory: "common.StageResult | Sequence[common.ArtifactRef]"
-                ) -> tuple[common.ArtifactRef, common.ArtifactRef]:
-    """(memory table, memory samples) of a memory stage result (or its two refs)."""
-    files = memory.files if isinstance(memory, common.StageResult) else tuple(memory)
-    table = [f for f in files if f.rel_path.endswith("/memory.parquet")]
-    npz = [f for f in files if f.rel_path.endswith("/samples.npz")]
-    if len(table) != 1 or len(npz) != 1:
-        raise ValueError(f"memory artifacts {[f.rel_path for f in files]}: expected one memory.parquet and one "
-                         "samples.npz (the files of memory_update_task)")
-    return table[0], npz[0]
-
-
-def load_memory(root: str, memory) -> tuple[pa.Table, samples_lib.SampleSet]:
-    """The memory table and its SampleSet from a memory stage result (or its refs)."""
-    st, _ = common.open_store(str(root))
-    table_ref, npz_ref = memory_refs(memory)
-    table = pq.read_table(st.abspath(table_ref.rel_path))
-    table = table.take(pa.array(np.argsort(table.column("sample_index").to_numpy(), kind="stable")))
-    return table, samples_lib.SampleSet.load(st.abspath(npz_ref.rel_path))
-
-
-def targets_tables(results: Sequence[common.StageResult]) -> list[common.ArtifactRef]:
-    """The ``targets`` parquet files of the retrieve stage results."""
-    out = [f for res in results for f in res.files if _TARGETS_FILE.match(posixpath.basename(f.rel_path))]
-    if results and not out:
-        raise ValueError(f"retrieve results {[r.stage for r in results]}: no targets*.parquet among their files")
-    return out
-
-
-def load_new_targets(root: str, run: str, round_: int, results: Sequence[common.StageResult]
-                     ) -> tuple[pa.Table, samples_lib.SampleSet | None]:
-    """D_r: the retrieved (not discarded) target rows of the round and their samples (row i <->
-    row i), loaded through each row's sample_path / sample_index; sample_id set to `sample_id`
-    of (run, round, scenario_id, step), the id the train stage measured h(x) under."""
-    st, _ = common.open_store(str(root))
-    tables = [pq.read_table(st.abspath(ref.rel_path)) for ref in targets_tables(results)]
-    tables = [t for t in tables if t.num_rows]
-    if not tables:
-        return pa.table({k: [] for k in _CARRIED}), _empty_like(st, results)
-    keep_cols = list(_CARRIED) + ["sample_path", "sample_index", "discarded"]
-    table = pa.concat_tables([t.select(keep_cols).cast(tables[0].select(keep_cols).schema) for t in tables])
-    rows = [r for r in table.to_pylist() if not r["discarded"] and r["sample_path"] is not None]
-    by_path: dict[str, list[dict]] = {}
-    for r in rows:
-        by_path.setdefault(r["sample_path"], []).append(r)
-    parts, ordered = [], []
-    for path, group in by_path.items():
-        parts.append(samples_lib.SampleSet.load(st.abspath(path)).take(np.array([r["sample_index"] for r in group])))
-        ordered += group
-    log = common.logger()
-    for r in ordered:
-        canonical = sample_id(run, round_, r["scenario_id"], r["step"])
-        if r["sample_id"] != canonical:
-            log.warning("memory: target %s renamed %s (ids are run/round/scenario/step)", r["sample_id"], canonical)
-            r["sample_id"] = canonical
-    if not ordered:
-        return pa.table({k: [] for k in _CARRIED}), _empty_like(st, results)
-    return pa.Table.from_pylist([{k: r[k] for k in _CARRIED} for r in ordered]), samples_lib.SampleSet.concat(parts)
-
-
-def _empty_like(st, results: Sequence[common.StageResult]) -> samples_lib.SampleSet | None:
-    """No sample of a retrieve shard: an empty SampleSet shaped like the shards' (None without one)."""
-    npz = [f for res in results for f in res.files if f.rel_path.endswith(".npz")]
-    return samples_lib.SampleSet.load(st.abspath(npz[0].rel_path)).take(slice(0, 0)) if npz else None
-
-
-def measured_difficulty(root: str, train: common.StageResult) -> dict[str, float]:
-    """h(x) by sample id from the train stage's sample_losses: the mean over the round's epoch
-    rows of loss_as (new and memory samples)."""
-    st, _ = common.open_store(str(root))
-    refs = [f for f in train.files if _LOSSES_FILE.match(posixpath.basename(f.rel_path))]
-    if not refs:
-        raise ValueError(f"train result {train.stage}: no sample_losses.parquet among its files")
-    t = pa.concat_tables([pq.read_table(st.abspath(r.rel_path), columns=["sample_id", "source", "loss_as"])
-                          for r in refs])
-    keep = np.isin(np.asarray(t.column("source").to_pylist(), dtype=object), TRAIN_LOSS_SOURCES)
-    t = t.filter(pa.array(keep))
-    if not t.num_rows:
-        return {}
-    agg = t.group_by("sample_id").aggregate([("loss_as", "mean")])
-    return dict(zip(agg.column("sample_id").to_pylist(), agg.column("loss_as_mean").to_pylist()))
-
-
-def update_memory_stage(root: str, run: str, round_: int, previous: common.StageResult | None,
-                        targets: Sequence[common.StageResult], train: common.StageResult,
-                        cfg_section) -> common.StageResult:
-    """The resumable ``memory`` stage of round ``round_``: M_{r+1} (METHOD.md §6) →
-    ``<run>/round=<r>/memory/memory.parquet`` + ``samples.npz``. Keyed on the config section,
-    the previous memory's files, the round's targets files and the train stage's sample losses
-    (not its checkpoint: the memory does not depend on the weights)."""
-    st, cat = common.open_store(str(root))
-    cfg = memory_config(cfg_section)
-    prev_files = list(memory_refs(previous)) if previous is not None else []
-    target_files = [f for res in targets for f in res.files]
-    loss_files = [f for f in train.files if _LOSSES_FILE.match(posixpath.basename(f.rel_path))]
-    inputs = [f.sha256 for f in (*prev_files, *target_files, *loss_files)]
-
-    def compute(key: str) -> list[common.ArtifactRef]:
-        prev = load_memory(root, previous) if previous is not None else None
-        new_table, new_samples = load_new_targets(root, run, round_, targets)
-        if new_table.num_rows == 0:  # nothing retrieved this round: the memory carries over
-            if prev is None and new_samples is None:
-                raise ValueError(f"memory update of round {round_}: no retrieved targets, no sample file and no "
-                                 "previous memory to build a memory from")
-            new_table = (prev[0] if prev is not None else schemas.empty("memory")).select(list(_CARRIED)).slice(0, 0)
-            new_samples = new_samples if new_samples is not None else prev[1].take(slice(0, 0))
-        rel_table = st.artifact_path(run, round_, STAGE, "memory")
-        rel_npz = st.artifact_path(run, round_, STAGE, "samples", ext="npz")
-        table, mem_samples = update_memory(prev, (new_table, new_samples), measured_difficulty(root, train),
-                                           round_, cfg, samples_path=rel_npz)
-        mem_samples.save(st.abspath(rel_npz))  # atomic
-        out = [common.register(cat, run=run, round_=round_, stage=STAGE, shard=None, name="samples",
-                               file=common.file_of(st, rel_npz, mem_samples.size), key=key, fmt="npz"),
-               common.register(cat, run=run, round_=round_, stage=STAGE, shard=None, name="memory",
-                               file=st.write_parquet(rel_table, table), key=key)]
-        common.logger().info("memory round %d: %d kept of a pool of %d new + %d old (capacity %d), %d buckets",
-                             round_, table.num_rows, new_samples.size, 0 if prev is None else prev[1].size,
-                             cfg.capacity, len(set(table.column("bucket").to_pylist())))
-        return out
-
-    return common.run_stage(root, run=run, round_=round_, stage=STAGE, section=_section_dict(cfg_section),
-                            inputs=inputs, compute=compute)
-
-
-@task(name="memory-update", cache_policy=NO_CACHE)
-def memory_update_task(root: str, run: str, round_: int, previous: common.StageResult | None,
-                       targets: list[common.StageResult], train: common.StageResult,
-                       cfg_section: "config_lib.MemoryConfig") -> common.StageResult:
-    """METHOD.md §6 memory update after round ``round_``'s training → M_{r+1}."""
-    return update_memory_stage(root, run, round_, previous, targets, train, cfg_section)
-
-
 __all__ = ["MemoryConfig", "utility", "minmax", "priority", "primary_reason", "bucket_key",
            "bucket_balanced_selection", "pool_difficulty", "update_memory", "memory_response", "sample_id",
-           "expert_sample_id", "load_memory", "memory_update_task", "update_memory_stage"]
+           "expert_sample_id"]

@@ -20,35 +20,41 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+from typing import Annotated
 
 import numpy as np
+import pyarrow as pa
+
+from r2lpl import configs
 
 from r2lpl.sim import controller as controller_lib
 from r2lpl.sim import runner as runner_lib
+from r2lpl.storage import schemas
+
+STAGE = "mine"
 
 
-@dataclasses.dataclass(frozen=True)
+@configs.stage_config
 class MiningConfig:
     """METHOD.md §4 numbers; every field's default is the paper's (or its code's, marked)."""
 
-    failure_window_steps: int = 40  # W_F [steps of 0.1 s]
-    risk_window_steps: int = 10  # W_R [steps]
-    conflict_window_steps: int = 0  # conflict: the event step itself
-    off_road_failure_m: float = 0.5  # [m] (code) a corner further outside the drivable area fails
-    risk_ttc_s: float = 1.0  # [s] min TTC below this is a risk event
-    expert_wait_speed_mps: float = 0.5  # [m/s] the expert at or below this waits ...
-    policy_moving_speed_mps: float = 1.0  # [m/s] ... while the policy moves at or above this
-    lag_progress_m: float = 3.0  # [m] policy behind the expert's route progress by at least this ...
-    lag_expert_moving_mps: float = 1.0  # [m/s] ... while the expert moves at or above this
-    # (code) also flag the policy ahead of the expert by >= ahead_progress_m; off by default
-    # because the paper's rule is only "lags"
-    flag_ahead: bool = False
-    ahead_progress_m: float = 2.0  # [m]
-
-    def __post_init__(self) -> None:
-        for name in ("failure_window_steps", "risk_window_steps", "conflict_window_steps"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"MiningConfig.{name} must be >= 0, got {getattr(self, name)}")
+    failure_window_steps: Annotated[int, configs.field("W_F [steps of 0.1 s]", ge=0)] = 40
+    risk_window_steps: Annotated[int, configs.field("W_R [steps]", ge=0)] = 10
+    conflict_window_steps: Annotated[int, configs.field("W_C [steps]; 0: the conflict event step itself", ge=0)] = 0
+    off_road_failure_m: Annotated[float, configs.field(
+        "[m] (code) a corner further outside the drivable area fails")] = 0.5
+    risk_ttc_s: Annotated[float, configs.field("[s] min TTC below this is a risk event")] = 1.0
+    expert_wait_speed_mps: Annotated[float, configs.field("[m/s] the expert at or below this waits ...")] = 0.5
+    policy_moving_speed_mps: Annotated[float, configs.field(
+        "[m/s] ... while the policy moves at or above this (a conflict)")] = 1.0
+    lag_progress_m: Annotated[float, configs.field(
+        "[m] policy behind the expert's route progress by at least this ...")] = 3.0
+    lag_expert_moving_mps: Annotated[float, configs.field(
+        "[m/s] ... while the expert moves at or above this (a conflict)")] = 1.0
+    # off by default because the paper's rule is only "lags"
+    flag_ahead: Annotated[bool, configs.field(
+        "(code) also flag the policy ahead of the expert by >= ahead_progress_m")] = False
+    ahead_progress_m: Annotated[float, configs.field("[m] see flag_ahead")] = 2.0
 
 
 class Reason(enum.IntFlag):
@@ -249,17 +255,67 @@ def mine_rollouts(result: runner_lib.SimulationResult, cfg: MiningConfig = Minin
     return sig, mine_frames(sig, cfg)
 
 
-# ----------------------------------------------------------------------------- Prefect task
+# ----------------------------------------------------------------------------- mining from the tables
 
 
-from prefect import task  # noqa: E402  (the stage wrapper; the functions above need no Prefect)
-from prefect.cache_policies import NO_CACHE  # noqa: E402
+REASON_NAMES = ((Reason.FAILURE, "failure"), (Reason.RISK, "risk"),
+                (Reason.CONFLICT, "conflict"))
 
 
-@task(name="mine", cache_policy=NO_CACHE)
-def mine_task(root: str, run: str, round_: int, rollouts: list, cfg_section) -> "object":
-    """The round's ``mine/mined_frames.parquet`` (I_r) from every rollout shard's
-    ``rollout_steps`` (a `common.StageResult` list); returns the stage's StageResult."""
-    from r2lpl.tasks import rollout  # imports this module: resolved at call time
+def reason_names(bits: int) -> list[str]:
+    return [name for r, name in REASON_NAMES if int(bits) & int(r)]
 
-    return rollout.mine_stage(root, run, round_, rollouts, cfg_section)
+
+def signals_from_steps(steps: pa.Table) -> tuple[list[str], np.ndarray, RolloutSignals]:
+    """(scenario ids, first step (S,), RolloutSignals (S, T)) from ``rollout_steps`` rows: each
+    scenario's rows are consecutive simulated steps up to t_F, padded invalid to the longest."""
+    d = {c: steps.column(c).to_numpy(zero_copy_only=False) for c in (
+        "scenario_id", "step", "at_fault_collision", "off_road_m", "ego_speed_mps", "expert_speed_mps",
+        "progress_m", "expert_progress_m", "expert_valid")}
+    ttc = steps.column("min_ttc_s").fill_null(np.inf).to_numpy()
+    ids, inverse = np.unique(d["scenario_id"].astype(str), return_inverse=True)
+    first = np.full(len(ids), np.iinfo(np.int64).max)
+    np.minimum.at(first, inverse, d["step"].astype(np.int64))
+    pos = d["step"].astype(np.int64) - first[inverse]
+    shape = (len(ids), int(pos.max()) + 1 if len(pos) else 1)
+
+    def grid(values, fill, dtype):
+        out = np.full(shape, fill, dtype)
+        out[inverse, pos] = values
+        return out
+    valid = grid(True, False, bool)
+    sig = RolloutSignals(
+        valid=valid, at_fault_collision=grid(d["at_fault_collision"], False, bool),
+        off_road_m=grid(d["off_road_m"], np.nan, np.float64), min_ttc_s=grid(ttc, np.inf, np.float64),
+        policy_speed_mps=grid(d["ego_speed_mps"], np.nan, np.float64),
+        expert_speed_mps=grid(d["expert_speed_mps"], np.nan, np.float64),
+        policy_progress_m=grid(d["progress_m"], np.nan, np.float64),
+        expert_progress_m=grid(d["expert_progress_m"], np.nan, np.float64),
+        expert_valid=grid(d["expert_valid"], False, bool))
+    return list(ids), first, sig
+
+
+def mined_table(steps: pa.Table, cfg: MiningConfig = MiningConfig()) -> pa.Table:
+    """``mined_frames`` (METHOD.md §4 I_r) from ``rollout_steps`` rows of any number of scenarios."""
+    if steps.num_rows == 0:
+        return schemas.empty("mined_frames")
+    ids, first, sig = signals_from_steps(steps)
+    frames = mine_frames(sig, cfg)
+    scen_step = first[frames.row] + frames.step
+    key = {(s, int(t)): i for i, (s, t) in enumerate(zip(steps.column("scenario_id").to_pylist(),
+                                                         steps.column("step").to_pylist()))}
+    src = [key[(ids[r], int(t))] for r, t in zip(frames.row.tolist(), scen_step.tolist())]
+    base = steps.take(pa.array(src, pa.int64()))
+    failed = frames.steps_to_failure >= 0
+    t_f = first[frames.row] + frames.first_failure[frames.row]
+    names = [reason_names(b) for b in frames.reasons.tolist()]
+    cols = {
+        "scenario_id": base.column("scenario_id"), "scenario_type": base.column("scenario_type"),
+        "step": scen_step.astype(np.int32), "reasons": pa.array(names, pa.list_(pa.string())),
+        "primary_reason": pa.array([n[0] for n in names], pa.string()),
+        "min_ttc_s": schemas.nullable(frames.min_ttc_s, ~np.isfinite(frames.min_ttc_s), pa.float64()),
+        "failure_step": schemas.nullable(t_f, ~failed, pa.int32()),
+        "steps_to_failure": schemas.nullable(frames.steps_to_failure, ~failed, pa.int32()),
+        **{c: base.column(c) for c in ("ego_x_m", "ego_y_m", "ego_heading_rad", "ego_speed_mps")},
+    }
+    return schemas.conform("mined_frames", pa.table(cols))

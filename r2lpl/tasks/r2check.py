@@ -28,6 +28,7 @@ from r2lpl.sim import controller as controller_lib
 from r2lpl.sim import metrics as metrics_lib
 from r2lpl.sim import runner as runner_lib
 from r2lpl.sim import types
+from r2lpl.tasks import mine as mine_lib
 from r2lpl.tasks import retrieve as retrieve_lib
 from r2lpl.tasks import retrieve_stage
 from r2lpl.tasks import rollout as rollout_lib
@@ -44,6 +45,7 @@ RESIM_SCHEMA = pa.schema([
 @dataclasses.dataclass(frozen=True)
 class R2CheckConfig:
     rollout: rollout_lib.RolloutConfig = rollout_lib.RolloutConfig()
+    mining: mine_lib.MiningConfig = mine_lib.MiningConfig()
     retrieval: retrieve_lib.RetrievalConfig = retrieve_lib.RetrievalConfig()
     horizon_steps: int = 40  # 4 s at 0.1 s
     off_road_m: float = 0.5  # [m] as the failure detector (METHOD.md §4)
@@ -110,8 +112,8 @@ def check_chunk(scenarios: Sequence[types.Scenario], road_maps: dict, policy: An
     """Rollout, mining, retrieval and the re-simulations of some scenarios (one or more batches)."""
     policy = rollout_lib.load_policy(policy)
     library = policy.library
-    out = rollout_lib.rollout_policy(scenarios, road_maps, policy, cfg.rollout)
-    mined = rollout_lib.mined_table(out.steps, cfg.rollout.mining)
+    out = rollout_lib.rollout_policy(scenarios, road_maps, policy, cfg.rollout, mining=cfg.mining)
+    mined = mine_lib.mined_table(out.steps, cfg.mining)
     feature_cfg = policy.model.cfg.features if hasattr(policy, "model") else None
     contexts = retrieve_stage.rebuild_batches(scenarios, road_maps, out.steps, out.events)
     targets, samples, _ = retrieve_stage.retrieve_frames(

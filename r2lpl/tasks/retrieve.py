@@ -25,9 +25,12 @@ from __future__ import annotations
 import dataclasses
 import enum
 import time
-from typing import Union
+import typing
+from typing import Annotated, Literal, Union
 
 import numpy as np
+
+from r2lpl import configs
 
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import targets as targets_lib
@@ -37,11 +40,13 @@ from r2lpl.sim import runner as runner_lib
 from r2lpl.sim import scorer as scorer_lib
 from r2lpl.sim import types
 
-MODES = ("r2", "road")
+Mode = Literal["r2", "road"]
+MODES = typing.get_args(Mode)
 NO_VALID_ANCHOR = "no_valid_anchor"  # every preselected anchor has Q = 0
 NO_EXPERT_FUTURE = "no_expert_future"  # RoaD mode: the log has no future at this step
 UNRECOVERABLE_REASONS = (NO_VALID_ANCHOR, NO_EXPERT_FUTURE)
-CONTROLLERS = ("lqr", "lqr-batch", "none")
+Controller = Literal["lqr-batch", "lqr", "none"]
+CONTROLLERS = typing.get_args(Controller)
 SCORE_HORIZON_STEPS = 40  # 4 s of logged futures at 0.1 s are needed beyond "now"
 _MID_POSE = anchors_lib.ANCHOR_STEPS // 2 - 1  # pose at 2.0 s: the anchor's mid point
 _END_POSE = anchors_lib.ANCHOR_STEPS - 1  # pose at 4.0 s
@@ -55,56 +60,62 @@ class RecoverabilityClass(enum.IntEnum):
     FAR = 2
 
 
-@dataclasses.dataclass(frozen=True)
+@configs.stage_config
 class RetrievalConfig:
     """METHOD.md §5 numbers as defaults; fields marked "ours" are not in METHOD.md."""
 
-    mode: str = "r2"  # "r2": retrieved targets | "road": the log re-anchored (RoaD-style SFT)
+    mode: Annotated[Mode, configs.field(
+        "r2: retrieved targets | road: the log re-anchored (RoaD-style SFT, the ablation)")] = "r2"
     # 1. deviation classes (inclusive bounds)
-    near_position_m: float = 1.0
-    near_heading_deg: float = 15.0
-    near_speed_mps: float = 2.0
-    recoverable_position_m: float = 5.0
-    recoverable_heading_deg: float = 45.0
+    near_position_m: Annotated[float, configs.field("[m] near: position deviation at most this ...")] = 1.0
+    near_heading_deg: Annotated[float, configs.field("[deg] ... heading deviation at most this ...")] = 15.0
+    near_speed_mps: Annotated[float, configs.field("[m/s] ... and speed deviation at most this")] = 2.0
+    recoverable_position_m: Annotated[float, configs.field(
+        "[m] recoverable: position deviation at most this ...")] = 5.0
+    recoverable_heading_deg: Annotated[float, configs.field(
+        "[deg] ... and heading deviation at most this; else far")] = 45.0
     # 2. preselection (code): at the anchor's mid (2 s) and end (4 s) points
-    max_candidates: int = 1024
-    route_distance_m: float = 6.0  # [m] to the route's reference path
-    route_heading_deg: float = 60.0  # [deg] against the path's heading
-    drivable_margin_m: float = 0.0  # [m] (ours) mid/end rear axle at most this far outside the drivable area
+    max_candidates: Annotated[int, configs.field(
+        "(code) at most this many preselected anchors are scored", ge=1)] = 1024
+    route_distance_m: Annotated[float, configs.field("[m] mid/end point at most this far from the route's path")] = 6.0
+    route_heading_deg: Annotated[float, configs.field("[deg] mid/end heading within this of the path's")] = 60.0
+    drivable_margin_m: Annotated[float, configs.field(
+        "[m] (ours) mid/end rear axle at most this far outside the drivable area")] = 0.0
     # 3. Q: feasible under the tracker (the method's code, METHOD.md "feasible"): "lqr-batch" (default)
     # fits each anchor once and tracks it, as PDM scores its proposals (tuplan_garage's batch
     # tracker; 8 ms per frame of ~400 anchors against 30 ms, bench/retrieve.py); "lqr" refits the
     # rest of the anchor every step (the devkit's closed-loop tracker); "none" = as planned
-    controller: str = "lqr-batch"
-    scorer: scorer_lib.ScorerConfig = scorer_lib.ScorerConfig()
+    controller: Annotated[Controller, configs.field(
+        "tracker under which Q is scored: lqr-batch | lqr | none (as planned)")] = "lqr-batch"
+    scorer: Annotated[scorer_lib.ScorerConfig, configs.field(
+        "constants of Q (sim.scorer.ScorerConfig)")] = scorer_lib.ScorerConfig()
     # 4. signals (all ours). c^ref = exp(-mean dist / ref_distance_scale_m - mean |dpsi| / ref_heading_scale_rad)
-    ref_distance_scale_m: float = 1.75  # [m] half a lane: e^-1 at a mean half-lane offset
-    ref_heading_scale_rad: float = 0.25  # [rad] (~14 deg)
+    ref_distance_scale_m: Annotated[float, configs.field(
+        "[m] c^ref: half a lane, e^-1 at a mean half-lane offset")] = 1.75
+    ref_heading_scale_rad: Annotated[float, configs.field("[rad] c^ref heading scale (~14 deg)")] = 0.25
     # c^E = exp(-aH dH - aP dP - apsi dpsi - av dv)
-    alpha_shape: float = 0.2  # [1/m] on d_H, the symmetric Hausdorff distance of the positions
-    alpha_progress: float = 1.0  # on d_P = |p_a - p_E| / max(|p_a|, |p_E|, progress_floor_m)
-    alpha_heading: float = 1.0  # [1/rad] on d_psi, the mean absolute heading difference
-    alpha_speed: float = 0.2  # [s/m] on d_v, the mean absolute speed difference
-    progress_floor_m: float = 2.0  # [m] keeps d_P finite for a standing expert and anchor
+    alpha_shape: Annotated[float, configs.field(
+        "[1/m] c^E on d_H, the symmetric Hausdorff distance of the positions")] = 0.2
+    alpha_progress: Annotated[float, configs.field(
+        "c^E on d_P = |p_a - p_E| / max(|p_a|, |p_E|, progress_floor_m)")] = 1.0
+    alpha_heading: Annotated[float, configs.field("[1/rad] c^E on d_psi, the mean absolute heading difference")] = 1.0
+    alpha_speed: Annotated[float, configs.field("[s/m] c^E on d_v, the mean absolute speed difference")] = 0.2
+    progress_floor_m: Annotated[float, configs.field("[m] keeps d_P finite for a standing expert and anchor")] = 2.0
     # 5. class weights (q-bar, c^ref, c^E) and the near-log gate
-    weights_near: tuple[float, float, float] = (0.10, 0.10, 0.80)
-    weights_recoverable: tuple[float, float, float] = (0.65, 0.30, 0.05)
-    weights_far: tuple[float, float, float] = (0.80, 0.20, 0.00)
-    near_gate_margin: float = 0.05  # c^E within this of the best ...
-    near_gate_min: float = 0.75  # ... and at least this stay positive
+    weights_near: Annotated[tuple[float, float, float], configs.field(
+        "(q-bar, c^ref, c^E) weights of a near state")] = (0.10, 0.10, 0.80)
+    weights_recoverable: Annotated[tuple[float, float, float], configs.field(
+        "(q-bar, c^ref, c^E) of a recoverable state")] = (0.65, 0.30, 0.05)
+    weights_far: Annotated[tuple[float, float, float], configs.field(
+        "(q-bar, c^ref, c^E) of a far state")] = (0.80, 0.20, 0.00)
+    near_gate_margin: Annotated[float, configs.field("near-log gate: c^E within this of the best ...")] = 0.05
+    near_gate_min: Annotated[float, configs.field("... and at least this stay positive")] = 0.75
     # 6. stored target
-    top_k: int = 256
+    top_k: Annotated[int, configs.field("positive anchors stored per target", ge=1)] = 256
     # RoaD mode (ours): the pretraining "distance" kernel (model.targets.TargetConfig defaults)
-    road_num_nearest: int = 128
-    road_temperature_m: float = 1.0  # [m] y = exp(-d / T), d the mean position error
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"retrieval mode {self.mode!r}: choose one of {MODES}")
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"retrieval controller {self.controller!r}: choose one of {CONTROLLERS}")
-        if self.max_candidates < 1 or self.top_k < 1 or self.road_num_nearest < 1:
-            raise ValueError("max_candidates, top_k and road_num_nearest must be at least 1")
+    road_num_nearest: Annotated[int, configs.field("(ours) RoaD mode: the nearest anchors kept", ge=1)] = 128
+    road_temperature_m: Annotated[float, configs.field(
+        "[m] (ours) RoaD mode: y = exp(-d / T), d the mean position error")] = 1.0
 
     def class_weights(self, cls: RecoverabilityClass) -> tuple[float, float, float]:
         return {RecoverabilityClass.NEAR: self.weights_near, RecoverabilityClass.RECOVERABLE:

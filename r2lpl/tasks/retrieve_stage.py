@@ -9,7 +9,7 @@ exact), and for every mined frame
    (mode road, the RoaD-style ablation) — or an `Unrecoverable` outcome, which is written as a
    ``discarded`` row with its ``discard_reason`` (counted, never dropped);
 2. the sample's features are `features.build_features` of the very Observation the policy saw
-   at that step (`rollout.observation_at`), so training sees closed-loop features.
+   at that step (`sim.observe.observation_at`), so training sees closed-loop features.
 
 Writes ``retrieve/targets-<tag>.parquet`` (storage.schemas ``targets``) and the SampleSet
 ``retrieve/samples-<tag>.npz`` of the kept rows (``sample_index`` = the row in the npz).
@@ -18,44 +18,28 @@ Writes ``retrieve/targets-<tag>.parquet`` (storage.schemas ``targets``) and the 
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 import pyarrow as pa
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
+from r2lpl import configs
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import features as features_lib
 from r2lpl.model import samples as samples_lib
+from r2lpl.sim import observe
 from r2lpl.sim import runner as runner_lib
-from r2lpl.sim import scorer as scorer_lib
 from r2lpl.sim import types
 from r2lpl.storage import schemas
 from r2lpl.tasks import common
 from r2lpl.tasks import retrieve as retrieve_lib
-from r2lpl.tasks import rollout as rollout_lib
 
 if TYPE_CHECKING:
-    from r2lpl.pipeline import config as config_lib
-    from r2lpl.tasks import evaluate as evaluate_tasks
-    from r2lpl.tasks import scenarios as scenarios_task
+    from r2lpl.tasks import scenarios_stage as scenarios_task
 
 STAGE = "retrieve"
-
-
-def retrieval_config(section: Any = None) -> retrieve_lib.RetrievalConfig:
-    """RetrievalConfig from the ``retrieve`` section (a pydantic section, a dict, or None)."""
-    if isinstance(section, retrieve_lib.RetrievalConfig):
-        return section
-    d = section.model_dump() if hasattr(section, "model_dump") else dict(section or {})
-    d = {k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(retrieve_lib.RetrievalConfig)}}
-    if "scorer" in d:
-        d["scorer"] = scorer_lib.ScorerConfig(**(d["scorer"] or {}))
-    for k in ("weights_near", "weights_recoverable", "weights_far"):
-        if k in d:
-            d[k] = tuple(d[k])
-    return retrieve_lib.RetrievalConfig(**d)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +81,7 @@ def rebuild_batches(scenarios: Sequence[types.Scenario], road_maps: dict, steps:
         rr = np.array([row[s] for s in sid[take]], dtype=np.int64)
         tt = step[take].astype(np.int64) + batch.offset[rr]
         ego_states[rr, tt], known[rr, tt], pol[rr, tt] = state[take], True, anchor[take]
-        out.append(BatchContext(batch, ego_states, known, rollout_lib.ego_track_from_states(batch, ego_states, known),
+        out.append(BatchContext(batch, ego_states, known, observe.ego_track_from_states(batch, ego_states, known),
                                 pol))
     return out
 
@@ -133,7 +117,7 @@ def retrieve_frames(scenarios: Sequence[types.Scenario], road_maps: dict, steps:
         batch = ctx.batch
         mine_here = [f for f in frames if ctx_of.get(f["scenario_id"]) is ctx]
         if empty_feats is None:
-            empty_feats = features_lib.build_features(rollout_lib.observation_at(
+            empty_feats = features_lib.build_features(observe.observation_at(
                 batch, batch.start, ctx.ego_states, ctx.ego_track, rows=[0]), feature_cfg).take(np.zeros(0, np.int64))
         by_t: dict[int, list[tuple[int, dict]]] = {}
         for f in mine_here:
@@ -154,7 +138,7 @@ def retrieve_frames(scenarios: Sequence[types.Scenario], road_maps: dict, steps:
                 if on_frame:
                     on_frame(1)
             if kept:
-                obs = rollout_lib.observation_at(batch, t, ctx.ego_states, ctx.ego_track, rows=kept_rows)
+                obs = observe.observation_at(batch, t, ctx.ego_states, ctx.ego_track, rows=kept_rows)
                 feats = features_lib.build_features(obs, feature_cfg)
                 parts.append(_samples(feats, kept, library, cfg.top_k))
     samples = samples_lib.SampleSet.concat(parts) if parts else _empty_samples(empty_feats, library)
@@ -240,24 +224,22 @@ def counts_from_targets(table: pa.Table) -> retrieve_lib.RetrievalCounts:
 
 
 def retrieve_shard(root: str, run: str, round_: int, scen: "scenarios_task.ScenarioSetRef",
-                   mined: common.StageResult, rollouts: Sequence[common.StageResult], shard: "evaluate_tasks.Shard",
-                   checkpoint: common.ArtifactRef, cfg_section: Any) -> common.StageResult:
+                   mined: common.StageResult, rollouts: Sequence[common.StageResult], shard: common.Shard,
+                   checkpoint: common.ArtifactRef, cfg: retrieve_lib.RetrievalConfig) -> common.StageResult:
     """Resume-or-compute one shard's targets-<tag>.parquet and samples-<tag>.npz."""
     from r2lpl.model import checkpoint as checkpoint_lib
     from r2lpl.sim import evaluation
-    from r2lpl.tasks import scenarios as scenarios_task
+    from r2lpl.tasks import scenarios_stage as scenarios_task
 
     st, cat = common.open_store(root)
-    tag = rollout_lib.shard_tag(scen, shard)
+    tag = common.shard_tag(scen.name, shard)
     steps_ref = [f for r in rollouts for f in r.files if f.rel_path.endswith(f"/rollout_steps-{tag}.parquet")]
     events_ref = [f for r in rollouts for f in r.files if f.rel_path.endswith(f"/rollout_events-{tag}.parquet")]
     if len(steps_ref) != 1 or len(events_ref) != 1:
         raise ValueError(f"retrieve shard {tag}: expected one rollout_steps and one rollout_events file of this "
                          f"shard among the rollout results, got {len(steps_ref)} and {len(events_ref)}")
     mined_ref = mined.file("mined_frames.parquet")
-    cfg = retrieval_config(cfg_section)
-    section = {**(cfg_section.key_section() if hasattr(cfg_section, "key_section") else
-                  dataclasses.asdict(cfg)), "shard": shard.index, "shards": shard.count}
+    section = {**configs.key_section(cfg), "shard": shard.index, "shards": shard.count}
 
     def compute(key: str) -> list[common.ArtifactRef]:
         model, library, _ = checkpoint_lib.load_checkpoint(st.abspath(checkpoint.rel_path))
@@ -287,7 +269,7 @@ def retrieve_shard(root: str, run: str, round_: int, scen: "scenarios_task.Scena
 
 @task(name="retrieve-shard", cache_policy=NO_CACHE, task_run_name="retrieve-shard-{shard.index}")
 def retrieve_shard_task(root: str, run: str, round_: int, scen: "scenarios_task.ScenarioSetRef",
-                        mined: common.StageResult, rollouts: list[common.StageResult], shard: "evaluate_tasks.Shard",
-                        checkpoint: common.ArtifactRef, cfg_section: "config_lib.RetrieveConfig") -> common.StageResult:
+                        mined: common.StageResult, rollouts: list[common.StageResult], shard: common.Shard,
+                        checkpoint: common.ArtifactRef, cfg: retrieve_lib.RetrievalConfig) -> common.StageResult:
     """R² (or RoaD-style) targets and samples of one shard's mined frames."""
-    return retrieve_shard(root, run, round_, scen, mined, rollouts, shard, checkpoint, cfg_section)
+    return retrieve_shard(root, run, round_, scen, mined, rollouts, shard, checkpoint, cfg)

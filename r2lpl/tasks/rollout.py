@@ -14,9 +14,8 @@
    mined scenarios (``write_logs = "mined"``: the drives a user wants to look at), or of every
    scenario (``"all"``), or none (``"none"``).
 
-`observation_at` rebuilds the exact Observation the policy saw at a step from the batch's log
-and the rollout's ego states (NR objects are the log, so nothing else is needed).
-The Prefect task `rollout_shard_task` (and `mine.mine_task` over `mine_stage`) wrap this with `common.run_stage`.
+`sim.observe.observation_at` rebuilds the exact Observation the policy saw at a step. Pure
+functions, no Prefect: the resumable task is `rollout_stage.rollout_shard_task`.
 """
 
 from __future__ import annotations
@@ -24,52 +23,44 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import Annotated, Any, Callable, Literal, Sequence
 
 import numpy as np
 import pyarrow as pa
-from prefect import task
-from prefect.cache_policies import NO_CACHE
+import pydantic
 
+from r2lpl import configs
 from r2lpl.sim import controller as controller_lib
 from r2lpl.sim import metrics as metrics_lib
 from r2lpl.sim import planners as planners_lib
 from r2lpl.sim import runner as runner_lib
 from r2lpl.sim import types
 from r2lpl.storage import schemas
-from r2lpl.tasks import common
 from r2lpl.tasks import mine as mine_lib
 
-if TYPE_CHECKING:
-    from r2lpl.pipeline import config as config_lib
-    from r2lpl.tasks import evaluate as evaluate_tasks
-    from r2lpl.tasks import scenarios as scenarios_task
-
 STAGE = "rollout"
-MINE_STAGE = "mine"
 PROTOCOL = "NR"
 SI = controller_lib.StateIndex
-WRITE_LOGS = ("none", "mined", "all")
 
 
-@dataclasses.dataclass(frozen=True)
+def _write_logs_switch(v: Any) -> Any:
+    """The former switch: true = every scenario, false = none."""
+    return ("all" if v else "none") if isinstance(v, bool) else v
+
+
+@configs.stage_config
 class RolloutConfig:
     """How pi_r is rolled out: METHOD.md §4 (0.1 s, NR); the tracker as in evaluation (lqr)."""
 
-    controller: str = "lqr"
-    batch_size: int = 64  # scenarios simulated in lockstep (one map per batch)
-    write_logs: str = "mined"  # MCAP drive logs: none | mined (scenarios with a mined frame) | all (~0.3 s each)
-    mining: mine_lib.MiningConfig = mine_lib.MiningConfig()
+    controller: Annotated[runner_lib.Controller, configs.field("the ego tracker, as in evaluation")] = "lqr"
+    batch_size: Annotated[int, configs.field("scenarios in lockstep, one map per batch", ge=1)] = 64
+    write_logs: Annotated[Literal["none", "mined", "all"], pydantic.BeforeValidator(_write_logs_switch), configs.field(
+        "MCAP drive logs under rollout/logs/ (~0.3 s each): none | mined (the scenarios with a mined frame: "
+        "the drives worth opening in Foxglove) | all; true/false mean all/none")] = "mined"
+    shards: Annotated[int, configs.field("rollout and retrieval fan out over the same shards", ge=1)] = 4
 
     def __post_init__(self) -> None:
-        if isinstance(self.write_logs, bool):  # the former switch: true = every scenario
-            object.__setattr__(self, "write_logs", "all" if self.write_logs else "none")
-        if self.write_logs not in WRITE_LOGS:
-            raise ValueError(f"rollout write_logs {self.write_logs!r}: choose one of {WRITE_LOGS}")
-        if self.controller not in runner_lib.CONTROLLERS:
-            raise ValueError(f"rollout controller {self.controller!r}: choose one of {runner_lib.CONTROLLERS}")
-        if self.batch_size < 1:
-            raise ValueError(f"rollout batch_size must be at least 1, got {self.batch_size}")
+        object.__setattr__(self, "write_logs", _write_logs_switch(self.write_logs))
 
 
 @dataclasses.dataclass
@@ -143,44 +134,6 @@ class RolloutOutput:
     log_paths: list[pathlib.Path]
 
 
-# ----------------------------------------------------------------------------- batches, observations
-
-
-def ego_track_from_states(batch: runner_lib.SimBatch, ego_states: np.ndarray, known: np.ndarray) -> types.Trajectory:
-    """(B, 1, T) ego box track as the runner builds it: the log up to ``start``, then boxes from
-    the rollout's rear-axle states (B, T, 7) on the simulated steps ``known`` (B, T) holds."""
-    ego = batch.log.map(lambda a: a[:, :1].copy())
-    steps = np.arange(batch.num_steps)
-    after = steps[None, :] > batch.start
-    box = runner_lib.ego_box_from_state(np.nan_to_num(ego_states))
-    for name, value in box.items():
-        getattr(ego, name)[:, 0] = np.where(after, value, getattr(ego, name)[:, 0])
-    ego.valid[:, 0] = np.where(after, known & (steps[None, :] < batch.end[:, None]), ego.valid[:, 0])
-    return ego
-
-
-def observation_at(batch: runner_lib.SimBatch, t: int, ego_states: np.ndarray, ego_track: types.Trajectory,
-                   rows: np.ndarray | None = None, history_steps: int = runner_lib.HISTORY_STEPS
-                   ) -> planners_lib.Observation:
-    """The Observation the (non-privileged) policy saw at aligned step ``t`` of an NR rollout:
-    ego state (B, 7) and box history from the rollout, objects' history from the log (ego slot
-    invalid), lights, map and route of the batch; ``rows`` keeps a subset of the batch."""
-    objects = dataclasses.replace(batch.log, valid=batch.log.valid.copy())
-    objects.valid[:, 0] = False
-    ego_hist = runner_lib._history(ego_track, t, history_steps)
-    agents = runner_lib._history(objects, t, history_steps)
-    active = t < batch.end - 1
-    state = np.asarray(ego_states[:, t], np.float64)
-    idx = np.arange(batch.size) if rows is None else np.asarray(rows, np.int64)
-    pick = lambda a: a[idx]  # noqa: E731
-    return planners_lib.Observation(
-        step=t, active=active[idx], ego_state=state[idx], ego_history=ego_hist.map(pick), agents=agents.map(pick),
-        categories=batch.categories[idx], maps=[batch.maps[i] for i in idx], routes=[batch.routes[i] for i in idx],
-        route_lane_ids=[batch.scenarios[i].route_lane_ids for i in idx],
-        traffic_lights=batch.light_states[idx][:, :, t], light_lanes=batch.light_lanes[idx], dt=batch.dt,
-        scenario_ids=[batch.scenario_ids[i] for i in idx])
-
-
 # ----------------------------------------------------------------------------- the rollout
 
 
@@ -194,13 +147,14 @@ def load_policy(policy: Any) -> Any:
 
 
 def simulate_batch(index: int, scenarios: Sequence[types.Scenario], road_maps: dict, policy: Any,
-                   cfg: RolloutConfig = RolloutConfig()) -> RolloutBatch:
+                   cfg: RolloutConfig = RolloutConfig(), mining: mine_lib.MiningConfig = mine_lib.MiningConfig()
+                   ) -> RolloutBatch:
     """One batch: closed loop with recording, then the mining signals and frames."""
     batch = runner_lib.make_batch(scenarios, road_maps)
     rec = RecordingPolicy(policy)
     result = runner_lib.simulate(batch, rec, runner_lib.SimConfig(controller=cfg.controller, agents="log",
                                                                   record_plans=cfg.write_logs != "none"))
-    sig, mined = mine_lib.mine_rollouts(result, cfg.mining)
+    sig, mined = mine_lib.mine_rollouts(result, mining)
     kinds: list[str | None] = []
     for b, t_f in enumerate(mined.first_failure.tolist()):
         if t_f >= batch.num_steps:
@@ -213,7 +167,8 @@ def simulate_batch(index: int, scenarios: Sequence[types.Scenario], road_maps: d
 
 def rollout_policy(scenarios: Sequence[types.Scenario], road_maps: dict, policy: Any,
                    cfg: RolloutConfig = RolloutConfig(), logs_dir: str | os.PathLike | None = None,
-                   on_batch: Callable[[int], None] | None = None, planner_name: str | None = None) -> RolloutOutput:
+                   on_batch: Callable[[int], None] | None = None, planner_name: str | None = None,
+                   mining: mine_lib.MiningConfig = mine_lib.MiningConfig()) -> RolloutOutput:
     """pi_r closed loop, NR, on ``scenarios`` (METHOD.md §4): ``policy`` is a checkpoint path or an
     AnchorPolicy-like object. Drive logs go to ``logs_dir`` as ``cfg.write_logs`` says.
     ``planner_name`` is what the tables and logs call the policy (default: its own name, which
@@ -222,9 +177,9 @@ def rollout_policy(scenarios: Sequence[types.Scenario], road_maps: dict, policy:
     name = planner_name or policy.name
     batches, steps, events, paths = [], [], [], []
     for i, chunk in enumerate(runner_lib.batches_by_map(scenarios, cfg.batch_size)):
-        rb = simulate_batch(i, chunk, road_maps, policy, cfg)
+        rb = simulate_batch(i, chunk, road_maps, policy, cfg, mining)
         batches.append(rb)
-        steps.append(steps_table(rb, cfg.mining))
+        steps.append(steps_table(rb, mining))
         events.append(events_table(rb, name))
         if cfg.write_logs != "none" and logs_dir is not None:
             from r2lpl.sim import mcap_export
@@ -242,10 +197,6 @@ def rollout_policy(scenarios: Sequence[types.Scenario], road_maps: dict, policy:
 
 
 # ----------------------------------------------------------------------------- tables
-
-
-def _nullable(values: np.ndarray, null: np.ndarray, type_: pa.DataType) -> pa.Array:
-    return pa.array(np.where(null, 0, values), type=type_, mask=np.asarray(null, bool))
 
 
 def _lists(values: np.ndarray, null: np.ndarray, type_: pa.DataType) -> pa.Array:
@@ -282,7 +233,7 @@ def steps_table(rb: RolloutBatch, mining: mine_lib.MiningConfig = mine_lib.Minin
         "expert_x_m": nan(ex), "expert_y_m": nan(ey), "expert_heading_rad": nan(log.heading),
         "expert_speed_mps": nan(np.hypot(log.vx, log.vy)), "expert_valid": sig.expert_valid[b, t],
         "progress_m": sig.policy_progress_m[b, t], "expert_progress_m": sig.expert_progress_m[b, t],
-        "min_ttc_s": _nullable(ttc, ~np.isfinite(ttc), pa.float64()),
+        "min_ttc_s": schemas.nullable(ttc, ~np.isfinite(ttc), pa.float64()),
         "at_fault_collision": sig.at_fault_collision[b, t],
         "off_road_m": np.nan_to_num(sig.off_road_m[b, t], nan=-np.inf),
         "off_road": np.nan_to_num(sig.off_road_m[b, t], nan=-np.inf) > mining.off_road_failure_m,
@@ -291,8 +242,8 @@ def steps_table(rb: RolloutBatch, mining: mine_lib.MiningConfig = mine_lib.Minin
         "ego_lane_id": pa.array(lane_ids, pa.string()),
         "in_multiple_lanes": np.asarray(ms["in_multiple_lanes"], bool)[b, t],
         "in_intersection": np.asarray(ms["in_intersection"], bool)[b, t],
-        "anchor_index": _nullable(rec.anchor_index[b, t], ~planned, pa.int32()),
-        "anchor_probability": _nullable(rec.probability[b, t], ~planned, pa.float32()),
+        "anchor_index": schemas.nullable(rec.anchor_index[b, t], ~planned, pa.int32()),
+        "anchor_probability": schemas.nullable(rec.probability[b, t], ~planned, pa.float32()),
         "top_index": _lists(rec.top_index[b, t], ~planned, pa.int32()),
         "top_logits": _lists(rec.top_logits[b, t], ~planned, pa.float32()),
     }
@@ -319,146 +270,3 @@ def events_table(rb: RolloutBatch, planner: str) -> pa.Table:
             **{k: float(res.metrics.values[k][i]) for k in metrics_lib.METRIC_NAMES},
         })
     return schemas.conform("rollout_events", pa.Table.from_pylist(rows, schema=schemas.SCHEMAS["rollout_events"]))
-
-
-# ----------------------------------------------------------------------------- mining from the tables
-
-
-REASON_NAMES = ((mine_lib.Reason.FAILURE, "failure"), (mine_lib.Reason.RISK, "risk"),
-                (mine_lib.Reason.CONFLICT, "conflict"))
-
-
-def reason_names(bits: int) -> list[str]:
-    return [name for r, name in REASON_NAMES if int(bits) & int(r)]
-
-
-def signals_from_steps(steps: pa.Table) -> tuple[list[str], np.ndarray, mine_lib.RolloutSignals]:
-    """(scenario ids, first step (S,), RolloutSignals (S, T)) from ``rollout_steps`` rows: each
-    scenario's rows are consecutive simulated steps up to t_F, padded invalid to the longest."""
-    d = {c: steps.column(c).to_numpy(zero_copy_only=False) for c in (
-        "scenario_id", "step", "at_fault_collision", "off_road_m", "ego_speed_mps", "expert_speed_mps",
-        "progress_m", "expert_progress_m", "expert_valid")}
-    ttc = steps.column("min_ttc_s").fill_null(np.inf).to_numpy()
-    ids, inverse = np.unique(d["scenario_id"].astype(str), return_inverse=True)
-    first = np.full(len(ids), np.iinfo(np.int64).max)
-    np.minimum.at(first, inverse, d["step"].astype(np.int64))
-    pos = d["step"].astype(np.int64) - first[inverse]
-    shape = (len(ids), int(pos.max()) + 1 if len(pos) else 1)
-
-    def grid(values, fill, dtype):
-        out = np.full(shape, fill, dtype)
-        out[inverse, pos] = values
-        return out
-    valid = grid(True, False, bool)
-    sig = mine_lib.RolloutSignals(
-        valid=valid, at_fault_collision=grid(d["at_fault_collision"], False, bool),
-        off_road_m=grid(d["off_road_m"], np.nan, np.float64), min_ttc_s=grid(ttc, np.inf, np.float64),
-        policy_speed_mps=grid(d["ego_speed_mps"], np.nan, np.float64),
-        expert_speed_mps=grid(d["expert_speed_mps"], np.nan, np.float64),
-        policy_progress_m=grid(d["progress_m"], np.nan, np.float64),
-        expert_progress_m=grid(d["expert_progress_m"], np.nan, np.float64),
-        expert_valid=grid(d["expert_valid"], False, bool))
-    return list(ids), first, sig
-
-
-def mined_table(steps: pa.Table, cfg: mine_lib.MiningConfig = mine_lib.MiningConfig()) -> pa.Table:
-    """``mined_frames`` (METHOD.md §4 I_r) from ``rollout_steps`` rows of any number of scenarios."""
-    if steps.num_rows == 0:
-        return schemas.empty("mined_frames")
-    ids, first, sig = signals_from_steps(steps)
-    frames = mine_lib.mine_frames(sig, cfg)
-    scen_step = first[frames.row] + frames.step
-    key = {(s, int(t)): i for i, (s, t) in enumerate(zip(steps.column("scenario_id").to_pylist(),
-                                                         steps.column("step").to_pylist()))}
-    src = [key[(ids[r], int(t))] for r, t in zip(frames.row.tolist(), scen_step.tolist())]
-    base = steps.take(pa.array(src, pa.int64()))
-    failed = frames.steps_to_failure >= 0
-    t_f = first[frames.row] + frames.first_failure[frames.row]
-    names = [reason_names(b) for b in frames.reasons.tolist()]
-    cols = {
-        "scenario_id": base.column("scenario_id"), "scenario_type": base.column("scenario_type"),
-        "step": scen_step.astype(np.int32), "reasons": pa.array(names, pa.list_(pa.string())),
-        "primary_reason": pa.array([n[0] for n in names], pa.string()),
-        "min_ttc_s": _nullable(frames.min_ttc_s, ~np.isfinite(frames.min_ttc_s), pa.float64()),
-        "failure_step": _nullable(t_f, ~failed, pa.int32()),
-        "steps_to_failure": _nullable(frames.steps_to_failure, ~failed, pa.int32()),
-        **{c: base.column(c) for c in ("ego_x_m", "ego_y_m", "ego_heading_rad", "ego_speed_mps")},
-    }
-    return schemas.conform("mined_frames", pa.table(cols))
-
-
-# ----------------------------------------------------------------------------- Prefect tasks
-
-
-def shard_tag(scen: "scenarios_task.ScenarioSetRef", shard: "evaluate_tasks.Shard") -> str:
-    return f"{scen.name}.{shard.index:03d}"
-
-
-def config_of(section: Any) -> RolloutConfig:
-    """RolloutConfig from the ``rollout`` section (and the ``mine`` one when given)."""
-    d = section.model_dump() if hasattr(section, "model_dump") else dict(section or {})
-    mining = d.pop("mining", None) or {}
-    d = {k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(RolloutConfig)}}
-    return RolloutConfig(**d, mining=mine_lib.MiningConfig(**mining))
-
-
-def rollout_shard(root: str, run: str, round_: int, scen: "scenarios_task.ScenarioSetRef",
-                  shard: "evaluate_tasks.Shard", checkpoint: common.ArtifactRef, cfg_section: Any
-                  ) -> common.StageResult:
-    """Resume-or-compute one shard: rollout_steps-<tag>, rollout_events-<tag>, logs/<id>.mcap."""
-    from r2lpl.sim import evaluation
-    from r2lpl.tasks import scenarios as scenarios_task
-
-    st, cat = common.open_store(root)
-    tag = shard_tag(scen, shard)
-    cfg = config_of(cfg_section)
-    section = {**(cfg_section.key_section() if hasattr(cfg_section, "key_section") else dict(cfg_section or {})),
-               "shard": shard.index, "shards": shard.count}
-
-    def compute(key: str) -> list[common.ArtifactRef]:
-        subset = scenarios_task.load_set(root, scen, list(shard.scenario_ids))
-        logs_rel = f"{run}/round={round_}/{STAGE}/logs"
-        out = rollout_policy(subset.scenarios, evaluation.road_maps_for(subset), st.abspath(checkpoint.rel_path),
-                             cfg, logs_dir=st.abspath(logs_rel), planner_name=f"checkpoint:{checkpoint.rel_path}",
-                             on_batch=common.progress(len(subset.scenarios), "scenarios"))
-        refs = []
-        for table, name in ((out.steps, "rollout_steps"), (out.events, "rollout_events")):
-            rel = st.artifact_path(run, round_, STAGE, name, shard=tag)
-            refs.append(common.register(cat, run=run, round_=round_, stage=STAGE, shard=tag, name=name,
-                                        file=st.write_parquet(rel, table), key=key))
-        for p in out.log_paths:
-            rel = f"{logs_rel}/{p.name}"
-            refs.append(common.register(cat, run=run, round_=round_, stage=STAGE, shard=tag, name=p.stem,
-                                        file=common.file_of(st, rel), key=key, fmt="mcap"))
-        return refs
-
-    return common.run_stage(root, run=run, round_=round_, stage=STAGE, section=section,
-                            inputs=[scen.sha256, shard.sha256, checkpoint.sha256], compute=compute, shard=tag,
-                            label=f"rollout shard {shard.index + 1} of {shard.count}")
-
-
-def mine_stage(root: str, run: str, round_: int, rollouts: Sequence[common.StageResult], cfg_section: Any
-               ) -> common.StageResult:
-    """Resume-or-compute the round's ``mine/mined_frames.parquet`` from every rollout shard."""
-    st, cat = common.open_store(root)
-    files = sorted((f for r in rollouts for f in r.files if "/rollout_steps-" in f.rel_path), key=lambda f: f.rel_path)
-    d = cfg_section.model_dump() if hasattr(cfg_section, "model_dump") else dict(cfg_section or {})
-    cfg = mine_lib.MiningConfig(**d)
-
-    def compute(key: str) -> list[common.ArtifactRef]:
-        tables = [st.read_parquet(f.rel_path) for f in files]
-        steps = pa.concat_tables(tables) if tables else schemas.empty("rollout_steps")
-        rel = st.artifact_path(run, round_, MINE_STAGE, "mined_frames")
-        return [common.register(cat, run=run, round_=round_, stage=MINE_STAGE, shard=None, name="mined_frames",
-                                file=st.write_parquet(rel, mined_table(steps, cfg)), key=key)]
-
-    return common.run_stage(root, run=run, round_=round_, stage=MINE_STAGE, section=dataclasses.asdict(cfg),
-                            inputs=[f.sha256 for f in files], compute=compute, label="mine")
-
-
-@task(name="rollout-shard", cache_policy=NO_CACHE, task_run_name="rollout-shard-{shard.index}")
-def rollout_shard_task(root: str, run: str, round_: int, scen: "scenarios_task.ScenarioSetRef",
-                       shard: "evaluate_tasks.Shard", checkpoint: common.ArtifactRef,
-                       cfg_section: "config_lib.RolloutConfig") -> common.StageResult:
-    """pi_r's NR rollout of one shard (reused when its artifacts are complete)."""
-    return rollout_shard(root, run, round_, scen, shard, checkpoint, cfg_section)

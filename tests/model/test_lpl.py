@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from r2lpl.model import losses, lpl
+from r2lpl.pipeline import config as config_lib
 
 import lpl_fixtures as fx
 
@@ -158,17 +159,17 @@ def test_variant_flags_switch_their_terms_off(data) -> None:
     no_exp = run(use_expert_mix=False)
     assert len(no_exp.expert_index) == 0 and all(h["loss_expert"] == 0 for h in no_exp.history)
     # R²-style SFT with memory and expert given trains exactly as with neither given
-    sft = lpl.train_round(fx.tiny_model(lib), new, mem, None, exp, lpl.LPLConfig.variant("r2-sft", **FAST))
+    sft = lpl.train_round(fx.tiny_model(lib), new, mem, None, exp, lpl.LPLConfig(**config_lib.variant_values("r2-sft")["lpl"], **FAST))
     bare = lpl.train_round(fx.tiny_model(lib), new, None, None, None, lpl.LPLConfig(**FAST))
     for k, v in _weights(sft.model).items():
         assert torch.equal(v, _weights(bare.model)[k]), k
-    with pytest.raises(ValueError, match="unknown LPL variant"):
-        lpl.LPLConfig.variant("nope")
+    with pytest.raises(ValueError, match="unknown variant"):
+        config_lib.variant_values("nope")
 
 
 def test_expert_log_sft_trains_on_the_expert_samples_only(data) -> None:
     lib, new, mem, exp = data
-    cfg = lpl.LPLConfig.variant("expert-sft", **FAST, expert_cap=7)
+    cfg = lpl.LPLConfig(**config_lib.variant_values("expert-sft")["lpl"], **FAST, expert_cap=7)
     res = lpl.train_round(fx.tiny_model(lib), None, mem, None, exp, cfg)
     assert set(res.sample_losses.source) == {"expert"} and res.num_new == 7 and res.num_memory == 0
     assert len(res.difficulty) == exp.size and int(np.isfinite(res.difficulty).sum()) == 7

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from r2lpl.model import anchors, checkpoint, features, policy
-from r2lpl.sim import maps, planners, runner
+from r2lpl.sim import maps, runner
+from r2lpl.sim import registry
 
 import scenes
 import test_planner as tp
@@ -19,12 +20,13 @@ def ckpt(tmp_path_factory):
     model = tp.tiny_model(seed=2, lib=lib)
     path = tmp_path_factory.mktemp("policy") / "tiny.pt"
     checkpoint.save_checkpoint(path, model, lib, {})
+    policy.register()  # checkpoint:PATH, as the CLI and the evaluate task do
     return path, model, lib
 
 
 def test_closed_loop_plan_is_the_argmax_anchor_in_the_map_frame(ckpt) -> None:
     path, model, lib = ckpt
-    pol = planners.make_planner(f"checkpoint:{path}")
+    pol = registry.make_planner(f"checkpoint:{path}")
     assert isinstance(pol, policy.AnchorPolicy) and pol.name == f"checkpoint:{path}"
     assert not pol.privileged
     seen = []
@@ -68,5 +70,5 @@ def test_from_model_and_bad_names(ckpt, tmp_path) -> None:
     with pytest.raises(ValueError, match="not library"):
         policy.AnchorPolicy.from_model(model, tp.tiny_library(seed=7))
     with pytest.raises(ValueError, match=r"missing\.pt: no such file"):
-        planners.make_planner(f"checkpoint:{tmp_path / 'missing.pt'}")
-    assert planners.PLANNER_PREFIXES["checkpoint"] is policy.AnchorPolicy
+        registry.make_planner(f"checkpoint:{tmp_path / 'missing.pt'}")
+    assert registry.PLANNER_PREFIXES["checkpoint"] is policy.AnchorPolicy

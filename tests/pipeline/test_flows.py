@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from r2lpl.pipeline import cli, flows
 from r2lpl.pipeline import config as config_lib
 from r2lpl.storage import catalog as catalog_lib
-from r2lpl.tasks import evaluate as evaluate_tasks
+from r2lpl.tasks import common
 
 from conftest import tiny_overrides
 
@@ -46,7 +46,7 @@ def test_pipeline_pretraining_follows_the_planner_presets_schedule_unless_told()
     # one recipe: `r2lpl pretrain --preset cpu` and the pipeline's pretrain stage share the lr and
     # warm-up of model.train.PRESET_OVERRIDES; the section's own fields still win where given
     from r2lpl.model import train
-    from r2lpl.tasks import pretrain
+    from r2lpl.tasks import pretrain_stage as pretrain
 
     cpu = config_lib.load_config(preset="cpu").pretrain
     assert pretrain.train_config(cpu) == train.preset_train_config("cpu", epochs=10, batch_size=64, seed=0)
@@ -56,29 +56,19 @@ def test_pipeline_pretraining_follows_the_planner_presets_schedule_unless_told()
     assert (got.lr, got.warmup_steps, got.epochs) == (0.001, 5, 10)
 
 
-def test_run_config_sections_mirror_the_library_configs_field_for_field_and_default_for_default() -> None:
-    # the pydantic sections restate the library dataclasses' fields (validated, documented for
-    # deployments); a section left as it is must give the library's own defaults, so that a
-    # default changed in one place only fails here instead of forking the method's numbers
-    import dataclasses
-
+def test_run_config_sections_are_the_library_configs_so_defaults_cannot_drift() -> None:
+    # each section is its stage's own config type (defined once, beside the rule): a section left
+    # as it is is the library's default, and there is no second list of fields to keep in step
     from r2lpl.model import lpl
-    from r2lpl.tasks import memory, mine, retrieve, retrieve_stage, rollout, train
+    from r2lpl.tasks import memory, mine, retrieve, rollout
 
     cfg = config_lib.RunConfig()
-    cases = {"memory": (memory.memory_config(cfg.memory), memory.MemoryConfig()),
-             "lpl": (train.lpl_config(cfg.lpl), lpl.LPLConfig()),
-             "mine": (mine.MiningConfig(**cfg.mine.model_dump()), mine.MiningConfig()),
-             "retrieve": (retrieve_stage.retrieval_config(cfg.retrieve), retrieve.RetrievalConfig()),
-             "rollout": (rollout.config_of(cfg.rollout), rollout.RolloutConfig())}
-    only_section = {"rollout": {"shards"}}  # the fan-out is the flow's, not the rollout's
-    only_library = {"rollout": {"mining"}}  # the rollout's mining is the `mine` section
-    for name, (converted, default) in cases.items():
-        section_fields = set(type(getattr(cfg, name)).model_fields)
-        library_fields = {f.name for f in dataclasses.fields(default)}
-        assert section_fields - library_fields == only_section.get(name, set()), name
-        assert library_fields - section_fields == only_library.get(name, set()), name
-        assert converted == default, name
+    cases = {"memory": (cfg.memory, memory.MemoryConfig()), "lpl": (cfg.lpl, lpl.LPLConfig()),
+             "mine": (cfg.mine, mine.MiningConfig()), "retrieve": (cfg.retrieve, retrieve.RetrievalConfig()),
+             "rollout": (cfg.rollout, rollout.RolloutConfig())}
+    for name, (section, default) in cases.items():
+        assert type(section) is type(default) and config_lib.SECTIONS[name] is type(default), name
+        assert section == default, name
 
 
 @pytest.mark.parametrize("text, field", [("evaluate:\n  shards: 0\n", "evaluate.shards"),
@@ -96,10 +86,10 @@ def test_a_bad_config_is_one_line_naming_file_and_field(tmp_path, text, field) -
 
 def test_shards_are_cut_by_map_then_id_whatever_the_input_order() -> None:
     index = [("m2", "a"), ("m1", "z"), ("m1", "b"), ("m2", "c"), ("m1", "k")]
-    shards = evaluate_tasks.plan_shards(index, 2)
+    shards = common.plan_shards(index, 2)
     assert [s.scenario_ids for s in shards] == [("b", "k", "z"), ("a", "c")]
-    assert [s.sha256 for s in evaluate_tasks.plan_shards(index[::-1], 2)] == [s.sha256 for s in shards]
-    assert len(evaluate_tasks.plan_shards(index, 9)) == 5  # never an empty shard
+    assert [s.sha256 for s in common.plan_shards(index[::-1], 2)] == [s.sha256 for s in shards]
+    assert len(common.plan_shards(index, 9)) == 5  # never an empty shard
 
 
 # ----------------------------------------------------------------------------- flows

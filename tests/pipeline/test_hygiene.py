@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 from r2lpl.pipeline import cli, demo, flows, servers
 from r2lpl.pipeline import serve as serve_lib
-from r2lpl.tasks import evaluate as evaluate_tasks
+from r2lpl.tasks import evaluate_stage as evaluate_tasks
 
 from conftest import tiny_overrides
 

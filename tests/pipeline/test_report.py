@@ -17,7 +17,7 @@ from r2lpl.pipeline import cli, report
 from r2lpl.storage import catalog as catalog_lib
 from r2lpl.storage import schemas
 from r2lpl.storage import store as store_lib
-from r2lpl.tasks import evaluate as evaluate_tasks
+from r2lpl.tasks import evaluate_stage as evaluate_tasks
 
 SPLIT = "synth-hard"
 REASONS = ("failure", "risk", "conflict")

@@ -14,7 +14,7 @@ import pytest
 
 from r2lpl.pipeline import flows
 from r2lpl.storage import catalog as catalog_lib
-from r2lpl.tasks import evaluate as evaluate_tasks
+from r2lpl.tasks import evaluate_stage as evaluate_tasks
 
 from conftest import tiny_overrides
 from test_flows import files_under, stage_counts
@@ -77,7 +77,7 @@ _KILLED_SCRIPT = textwrap.dedent("""
     import pathlib, sys, time
     sys.path[:0] = {paths!r}
     from r2lpl.pipeline import flows
-    from r2lpl.tasks import evaluate as evaluate_tasks
+    from r2lpl.tasks import evaluate_stage as evaluate_tasks
     from conftest import tiny_overrides
 
     real = evaluate_tasks.shard_rows

@@ -115,12 +115,13 @@ def test_real_metadata_keeps_source_paths_ids_and_licence(real_set):
 def test_real_log_replay_with_the_lqr_tracker_stays_on_the_log_and_scores_85(source, request):
     """Issue 15: the expert's logs replayed through the devkit's LQR (NR) score >= 85 per source:
     the plan starts at the logged pose now, so a drifting ego is pulled back to its log."""
-    from r2lpl.sim import maps, planners, runner
+    from r2lpl.sim import maps, runner
+    from r2lpl.sim import registry
 
     scenario_set = request.getfixturevalue(f"{source}_set")[0]
     road_maps = {k: maps.RoadMap(v) for k, v in scenario_set.maps.items()}
     batch = runner.make_batch(scenario_set.scenarios, road_maps)
-    res = runner.simulate(batch, planners.make_planner("log-replay"), runner.SimConfig(controller="lqr", agents="log"))
+    res = runner.simulate(batch, registry.make_planner("log-replay"), runner.SimConfig(controller="lqr", agents="log"))
     assert res.metrics.score.mean() >= 0.85, res.metrics.score
     for name in ("no_ego_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance"):
         assert res.metrics.values[name].min() == 1.0, name

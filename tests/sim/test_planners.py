@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from r2lpl.sim import controller, maps, planners, types
+from r2lpl.sim import registry
 
 from test_agents import junction_road
 
@@ -64,7 +65,7 @@ def test_constant_velocity_extrapolates_speed_along_heading_exactly(road) -> Non
     rng = np.random.default_rng(0)
     state = np.zeros((5, 7))
     state[:, :4] = rng.uniform([-50, -50, -np.pi, 0], [50, 50, np.pi, 20], (5, 4))
-    plan = planners.make_planner("constant-velocity").plan(observation(road, state))
+    plan = registry.make_planner("constant-velocity").plan(observation(road, state))
     t = np.arange(1, 81) * 0.1
     np.testing.assert_allclose(plan.times_s, t)
     expect_x = state[:, :1] + state[:, 3:4] * t * np.cos(state[:, 2:3])
@@ -84,7 +85,7 @@ def test_log_replay_starts_at_the_logged_pose_now_and_carries_on_where_the_log_e
     fut.heading[:, 0] = 0.1 * t
     fut.valid[:] = True
     fut.valid[1, 0, 30:] = False  # the second log ends after 2.9 s
-    planner = planners.make_planner("log-replay")
+    planner = registry.make_planner("log-replay")
     assert planner.privileged
     plan = planner.plan(observation(road, np.zeros((2, 7)), expert=fut))  # the ego far from its log
     np.testing.assert_allclose(plan.times_s, np.arange(81) * 0.1)  # now, then 8 s at 0.1 s
@@ -132,7 +133,7 @@ def _displaced_replay(road, planner, lateral_m: float, steps: int) -> np.ndarray
 
 
 def test_log_replay_pulls_an_ego_displaced_sideways_back_to_its_log(road) -> None:
-    offsets = _displaced_replay(road, planners.make_planner("log-replay"), 1.0, 60)
+    offsets = _displaced_replay(road, registry.make_planner("log-replay"), 1.0, 60)
     assert np.abs(offsets[-10:]).max() < 0.2  # within 0.2 m after 5 s
     # the plan that started at +0.1 s showed the tracker its own pose now: zero error, no pull
     older = _displaced_replay(road, planners.LogReplayPlanner(logged_pose_now=False), 1.0, 60)
@@ -140,7 +141,7 @@ def test_log_replay_pulls_an_ego_displaced_sideways_back_to_its_log(road) -> Non
 
 
 def test_idm_planner_follows_the_route_centreline_towards_the_speed_limit(road) -> None:
-    planner = planners.make_planner("idm")
+    planner = registry.make_planner("idm")
     plan = planner.plan(observation(road, ego_state(20.0, 5.0, y=0.6)))
     assert plan.times_s[0] == 0.0 and len(plan.times_s) == 81  # a pose now, then 8 s at 0.1 s
     np.testing.assert_allclose(plan.poses[0, 1:, 1], 0.0, atol=1e-9)  # snapped to the centreline
@@ -152,7 +153,7 @@ def test_idm_planner_follows_the_route_centreline_towards_the_speed_limit(road) 
 
 
 def test_idm_planner_stops_behind_a_stopped_lead_in_closed_loop(road) -> None:
-    planner = planners.make_planner("idm")
+    planner = registry.make_planner("idm")
     states = closed_loop(road, planner, ego_state(20.0, 10.0), 200, stopped_car(1, 80.0))
     front = states[:, 0] + FRONT_FROM_REAR
     rear_of_lead = 80.0 - 2.25
@@ -161,7 +162,7 @@ def test_idm_planner_stops_behind_a_stopped_lead_in_closed_loop(road) -> None:
 
 
 def test_idm_planner_waits_at_a_red_route_connector_and_goes_on_green(road) -> None:
-    planner = planners.make_planner("idm")
+    planner = registry.make_planner("idm")
     red_until = 120
     light = lambda k: types.TrafficLight.RED if k < red_until else types.TrafficLight.GREEN
     states = closed_loop(road, planner, ego_state(20.0, 10.0), 160, light_at=light)
@@ -185,22 +186,22 @@ def test_idm_planner_batched_equals_one_scenario_at_a_time(road) -> None:
     lights = rng.choice([types.TrafficLight.RED, types.TrafficLight.GREEN], b)
     obs = observation(road, state, objects)
     obs = planners.Observation(**{**obs.__dict__, "traffic_lights": lights[:, None].astype(np.int8)})
-    batched = planners.make_planner("idm").plan(obs).poses
+    batched = registry.make_planner("idm").plan(obs).poses
     for i in range(b):
         one = observation(road, state[i:i + 1], objects.map(lambda a: a[i:i + 1]), lights[i])
-        np.testing.assert_allclose(batched[i:i + 1], planners.make_planner("idm").plan(one).poses,
+        np.testing.assert_allclose(batched[i:i + 1], registry.make_planner("idm").plan(one).poses,
                                    atol=1e-9)
 
 
 def test_make_planner_knows_the_builtins_and_prefixes() -> None:
-    assert set(planners.PLANNERS) >= {"log-replay", "constant-velocity", "idm"}
-    assert planners.make_planner("idm").name == "idm"
+    assert set(registry.PLANNERS) >= {"log-replay", "constant-velocity", "idm"}
+    assert registry.make_planner("idm").name == "idm"
     made = []
-    planners.PLANNER_PREFIXES["fake"] = lambda arg: made.append(arg) or planners.ConstantVelocityPlanner()
+    registry.PLANNER_PREFIXES["fake"] = lambda arg: made.append(arg) or planners.ConstantVelocityPlanner()
     try:
-        assert planners.make_planner("fake:some/path.pt").name == "constant-velocity"
+        assert registry.make_planner("fake:some/path.pt").name == "constant-velocity"
         assert made == ["some/path.pt"]
     finally:
-        del planners.PLANNER_PREFIXES["fake"]
+        del registry.PLANNER_PREFIXES["fake"]
     with pytest.raises(ValueError, match="unknown planner 'nope'"):
-        planners.make_planner("nope")
+        registry.make_planner("nope")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from r2lpl.sim import maps, metrics, planners, runner, types
+from r2lpl.sim import registry
 
 from scenes import straight_map, straight_scenario
 
@@ -27,7 +28,7 @@ def _scenarios() -> list[types.Scenario]:
 
 def test_log_replay_with_perfect_controller_reproduces_the_log(road) -> None:
     batch = runner.make_batch(_scenarios()[:1], road)
-    res = runner.simulate(batch, planners.make_planner("log-replay"), runner.SimConfig(controller="perfect"))
+    res = runner.simulate(batch, registry.make_planner("log-replay"), runner.SimConfig(controller="perfect"))
     sim = res.simulated[0]
     np.testing.assert_allclose(res.ego.x[0, 0, sim], batch.log.x[0, 0, sim], atol=1e-6)
     np.testing.assert_allclose(res.ego.y[0, 0, sim], batch.log.y[0, 0, sim], atol=1e-6)
@@ -36,7 +37,7 @@ def test_log_replay_with_perfect_controller_reproduces_the_log(road) -> None:
 
 def test_log_replay_with_lqr_scores_a_clean_drive_fully(road) -> None:
     batch = runner.make_batch(_scenarios()[:1], road)
-    res = runner.simulate(batch, planners.make_planner("log-replay"), runner.SimConfig(controller="lqr"))
+    res = runner.simulate(batch, registry.make_planner("log-replay"), runner.SimConfig(controller="lqr"))
     sim = res.simulated[0]
     err = np.hypot(res.ego.x[0, 0, sim] - batch.log.x[0, 0, sim], res.ego.y[0, 0, sim] - batch.log.y[0, 0, sim])
     assert err.max() < 0.5
@@ -47,9 +48,9 @@ def test_log_replay_with_lqr_scores_a_clean_drive_fully(road) -> None:
 def test_batched_simulation_equals_one_scenario_at_a_time(road, agents: str) -> None:
     cfg = runner.SimConfig(controller="lqr", agents=agents)
     scen = _scenarios()
-    together = runner.simulate(runner.make_batch(scen, road), planners.make_planner("idm"), cfg)
+    together = runner.simulate(runner.make_batch(scen, road), registry.make_planner("idm"), cfg)
     for b, s in enumerate(scen):
-        alone = runner.simulate(runner.make_batch([s], road), planners.make_planner("idm"), cfg)
+        alone = runner.simulate(runner.make_batch([s], road), registry.make_planner("idm"), cfg)
         o = together.batch.offset[b]
         sim = alone.simulated[0]
         idx = np.flatnonzero(sim)
@@ -62,7 +63,7 @@ def test_batched_simulation_equals_one_scenario_at_a_time(road, agents: str) -> 
 
 def test_ragged_scenarios_are_masked_after_their_end(road) -> None:
     scen = _scenarios()
-    res = runner.simulate(runner.make_batch(scen, road), planners.make_planner("constant-velocity"))
+    res = runner.simulate(runner.make_batch(scen, road), registry.make_planner("constant-velocity"))
     b = 1  # 120 steps, current step 15: simulated for 104 steps, ends before the others
     assert res.simulated[b].sum() == scen[b].num_steps - scen[b].current_step
     last = res.batch.end[b] - 1
@@ -71,7 +72,7 @@ def test_ragged_scenarios_are_masked_after_their_end(road) -> None:
 
 
 def test_non_reactive_agents_replay_their_log(road) -> None:
-    res = runner.simulate(runner.make_batch(_scenarios(), road), planners.make_planner("idm"))
+    res = runner.simulate(runner.make_batch(_scenarios(), road), registry.make_planner("idm"))
     v = res.batch.log.valid[:, 1:]
     np.testing.assert_array_equal(res.agents.x[:, 1:][v], res.batch.log.x[:, 1:][v])
 
@@ -84,7 +85,7 @@ class _Spy:
 
     def __init__(self) -> None:
         self.seen: list[planners.Observation] = []
-        self._cv = planners.make_planner("constant-velocity")
+        self._cv = registry.make_planner("constant-velocity")
 
     def reset(self, batch) -> None:
         self._cv.reset(batch)

@@ -15,7 +15,8 @@ from mcap_protobuf import decoder as mcap_decoder
 from typer.testing import CliRunner
 
 from r2lpl.pipeline import cli
-from r2lpl.sim import evaluation, maps, mcap_export, planners, runner, types
+from r2lpl.sim import evaluation, maps, mcap_export, runner, types
+from r2lpl.sim import registry
 from r2lpl.sim import format as fmt
 from r2lpl.storage import mcap_log
 
@@ -209,7 +210,7 @@ def simulated() -> runner.SimulationResult:
     scen = [straight_scenario("a", speed_mps=10.0, num_steps=60, others=[dict(x=80.0, y=3.5, speed=9.0)]),
             straight_scenario("b", speed_mps=6.0, num_steps=45, current_step=15,
                               others=[dict(x=70.0, y=0.0, speed=8.0), dict(x=40.0, y=3.5, speed=0.0)])]
-    return runner.simulate(runner.make_batch(scen, road), planners.make_planner("idm"),
+    return runner.simulate(runner.make_batch(scen, road), registry.make_planner("idm"),
                            runner.SimConfig(agents="idm", record_plans=True))
 
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import scenes
-from r2lpl.sim import maps, planners, runner, types
+from r2lpl.sim import maps, runner, types
+from r2lpl.sim import registry
 from r2lpl.tasks import mine
 
 R = mine.Reason
@@ -210,7 +211,7 @@ def crash_result() -> runner.SimulationResult:
     """Constant velocity (10 m/s) into a car stopped on the ego's lane: an at-fault collision."""
     scen = scenes.straight_scenario("crash", speed_mps=10.0, others=[dict(x=100.0, y=0.0, speed=0.0)])
     batch = runner.make_batch([scen], {"straight": maps.RoadMap(scenes.straight_map())})
-    return runner.simulate(batch, planners.make_planner("constant-velocity"), runner.SimConfig(controller="lqr"))
+    return runner.simulate(batch, registry.make_planner("constant-velocity"), runner.SimConfig(controller="lqr"))
 
 
 def test_rollout_signals_of_a_crash_stop_at_the_collision(crash_result) -> None:

@@ -7,7 +7,8 @@ import pytest
 
 import scenes
 from r2lpl.model import anchors, targets
-from r2lpl.sim import controller, maps, planners, runner, types
+from r2lpl.sim import controller, maps, runner, types
+from r2lpl.sim import registry
 from r2lpl.tasks import retrieve
 
 C = retrieve.RecoverabilityClass
@@ -223,7 +224,7 @@ def near_log_library(scen: types.Scenario) -> anchors.AnchorLibrary:
 def test_retrieval_with_the_perfect_controller_on_an_exact_log_is_near_and_follows_the_log(road) -> None:
     scen = scenes.straight_scenario("log", speed_mps=10.0, others=[dict(x=80.0, y=3.5, speed=9.0)])
     batch = runner.make_batch([scen], {"straight": road})
-    result = runner.simulate(batch, planners.make_planner("log-replay"), runner.SimConfig(controller="perfect"))
+    result = runner.simulate(batch, registry.make_planner("log-replay"), runner.SimConfig(controller="perfect"))
     lib = near_log_library(scen)
     step = batch.start + 30
     outcomes, counts = retrieve.retrieve_mined(result, np.array([0]), np.array([step]), lib)

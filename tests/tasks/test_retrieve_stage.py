@@ -12,8 +12,8 @@ from r2lpl.model import samples
 from r2lpl.pipeline import config as config_lib
 from r2lpl.sim import format as fmt
 from r2lpl.storage import schemas
-from r2lpl.tasks import common, evaluate, mine, retrieve, retrieve_stage, rollout
-from r2lpl.tasks import scenarios as scenarios_task
+from r2lpl.tasks import common, mine, mine_stage, retrieve, retrieve_stage, rollout, rollout_stage
+from r2lpl.tasks import scenarios_stage as scenarios_task
 
 
 @pytest.fixture(scope="module")
@@ -22,16 +22,16 @@ def stages(tmp_path_factory):
     root = str(common.resolve_store(tmp / "store"))
     st, _ = common.open_store(root)
     fmt.write_scenario_set(fx.blocked_set(3), tmp / "set")
-    scen = scenarios_task.make_scenarios(root, "t", config_lib.ScenariosConfig(path=str(tmp / "set")))
+    scen = scenarios_task.make_scenarios(root, "t", scenarios_task.ScenariosConfig(path=str(tmp / "set")))
     path, model, lib = fx.tiny_checkpoint(tmp / "tiny.pt")
     shutil.copy(path, st.abspath("tiny.pt"))
     ck = common.ArtifactRef.of(common.file_of(st, "tiny.pt"))
-    shards = evaluate.plan_shards(scenarios_task.scenario_index(root, scen), 2)
+    shards = common.plan_shards(scenarios_task.scenario_index(root, scen), 2)
     cfg = config_lib.load_config(preset="tiny", overrides=["rollout.write_logs=true"])
 
     def run_all():
-        rolls = [rollout.rollout_shard_task.fn(root, "t", 1, scen, s, ck, cfg.rollout) for s in shards]
-        mined = mine.mine_task.fn(root, "t", 1, rolls, cfg.mine)
+        rolls = [rollout_stage.rollout_shard_task.fn(root, "t", 1, scen, s, ck, cfg.rollout) for s in shards]
+        mined = mine_stage.mine_task.fn(root, "t", 1, rolls, cfg.mine)
         rets = [retrieve_stage.retrieve_shard_task.fn(root, "t", 1, scen, mined, rolls, s, ck, cfg.retrieve)
                 for s in shards]
         return rolls, mined, rets
@@ -86,10 +86,10 @@ def test_a_second_run_of_every_stage_is_cached(stages) -> None:
 
 def test_road_mode_is_a_config_switch(stages) -> None:
     cfg = config_lib.load_config(preset="tiny", overrides=["retrieve.mode=road"])
-    assert retrieve_stage.retrieval_config(cfg.retrieve).mode == "road"
-    assert retrieve_stage.retrieval_config(config_lib.RetrieveConfig()) == retrieve.RetrievalConfig()
-    assert mine.MiningConfig(**config_lib.MineConfig().model_dump()) == mine.MiningConfig()
-    r = config_lib.RolloutConfig()
+    assert cfg.retrieve.mode == "road"
+    assert config_lib.RunConfig().retrieve == retrieve.RetrievalConfig()
+    assert config_lib.RunConfig().mine == mine.MiningConfig()
+    r = config_lib.RunConfig().rollout
     assert (r.controller, r.batch_size, r.write_logs) == (rollout.RolloutConfig().controller,
                                                           rollout.RolloutConfig().batch_size, "mined")
 

@@ -8,7 +8,7 @@ import torch
 
 import r2_fixtures as fx
 from r2lpl.model import features
-from r2lpl.sim import runner
+from r2lpl.sim import observe, runner
 from r2lpl.tasks import mine, retrieve_stage, rollout
 
 
@@ -77,7 +77,7 @@ def test_recorded_anchor_is_the_argmax_of_the_recorded_logits(rolled) -> None:
 
 def test_mined_frames_from_the_table_equal_the_in_memory_ones_and_never_follow_t_f(rolled) -> None:
     _, _, out, _, _ = rolled
-    table = rollout.mined_table(out.steps)
+    table = mine.mined_table(out.steps)
     rb = out.batches[0]
     batch = rb.result.batch
     expect = sorted((batch.scenario_ids[r], int(t - batch.offset[r]), mine.MinedFrames.reason_labels(rb.mined)[i])
@@ -103,7 +103,7 @@ def test_observation_at_rebuilds_the_features_the_policy_saw(rolled) -> None:
             continue
         want = seen[t].take(rows).to_numpy_dict()
         for ego_states, ego in ((res.ego_states, res.ego), (ctx.ego_states, ctx.ego_track)):
-            got = features.build_features(rollout.observation_at(res.batch, t, ego_states, ego, rows=rows),
+            got = features.build_features(observe.observation_at(res.batch, t, ego_states, ego, rows=rows),
                                           model.cfg.features).to_numpy_dict()
             assert got.keys() == want.keys()
             for k in want:

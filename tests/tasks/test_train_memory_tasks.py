@@ -11,18 +11,19 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from r2lpl.model import checkpoint, samples
+from r2lpl.model import checkpoint, lpl, samples
 from r2lpl.pipeline import config as config_lib
 from r2lpl.storage import schemas
 from r2lpl.tasks import common
 from r2lpl.tasks import memory as memory_task
-from r2lpl.tasks import train as train_task
+from r2lpl.tasks import memory_stage
+from r2lpl.tasks import train_stage as train_task
 
 import lpl_fixtures as fx
 
 RUN = "lpl-test"
-LPL = config_lib.LPLConfig(epochs=2, batch_size=4, lr=1e-3)
-MEMORY = config_lib.MemoryConfig(capacity=6)
+LPL = lpl.LPLConfig(epochs=2, batch_size=4, lr=1e-3)
+MEMORY = memory_task.MemoryConfig(capacity=6)
 
 
 def _ref(root, rel: str, rows=None) -> common.ArtifactRef:
@@ -118,13 +119,13 @@ def test_two_rounds_write_register_and_resume(inputs) -> None:
     again = train_task.train_task.fn(root, RUN, 1, inputs["base"], samples1, None, inputs["expert"], LPL)
     assert again.status == "cached" and again.files == t1.files
 
-    m1 = memory_task.memory_update_task.fn(root, RUN, 1, None, [inputs["ret1"]], t1, MEMORY)
+    m1 = memory_stage.memory_update_task.fn(root, RUN, 1, None, [inputs["ret1"]], t1, MEMORY)
     assert m1.status == "completed" and len(cat.find_artifacts(m1.key)) == 2
-    table1, mem1 = memory_task.load_memory(root, m1)
+    table1, mem1 = memory_stage.load_memory(root, m1)
     assert table1.num_rows == mem1.size == 6 and table1.schema == schemas.SCHEMAS["memory"]
     assert all(table1.column("revisited").to_pylist())
     assert set(table1.column("sample_path").to_pylist()) == {m1.file("/samples.npz").rel_path}
-    assert memory_task.memory_update_task.fn(root, RUN, 1, None, [inputs["ret1"]], t1, MEMORY).status == "cached"
+    assert memory_stage.memory_update_task.fn(root, RUN, 1, None, [inputs["ret1"]], t1, MEMORY).status == "cached"
 
     # round 2: replay the memory; the update pools it with the new targets
     samples2 = [inputs["ret2"].file("/samples.npz")]
@@ -133,8 +134,8 @@ def test_two_rounds_write_register_and_resume(inputs) -> None:
     mem_ids = {r["sample_id"] for r in losses2 if r["source"] == "memory"}
     assert mem_ids and mem_ids <= set(table1.column("sample_id").to_pylist())
     assert all(r["loss_der"] is not None for r in losses2 if r["source"] == "memory")
-    m2 = memory_task.memory_update_task.fn(root, RUN, 2, m1, [inputs["ret2"]], t2, MEMORY)
-    table2 = memory_task.load_memory(root, m2)[0].to_pylist()
+    m2 = memory_stage.memory_update_task.fn(root, RUN, 2, m1, [inputs["ret2"]], t2, MEMORY)
+    table2 = memory_stage.load_memory(root, m2)[0].to_pylist()
     assert len(table2) == 6 and {r["source_round"] for r in table2} <= {1, 2}
     assert len({r["sample_id"] for r in table2}) == 6
     memory_before = {name: _bytes(st, m, name) for name, m in (("/memory.parquet", m1), ("/samples.npz", m1))}
@@ -147,23 +148,21 @@ def test_two_rounds_write_register_and_resume(inputs) -> None:
     redo = train_task.train_task.fn(root, RUN, 1, inputs["base"], samples1, None, inputs["expert"], LPL)
     assert redo.status == "completed" and _bytes(st, redo, "/checkpoint.pt") == ck_bytes
     assert redo.files == t1.files
-    m1_again = memory_task.memory_update_task.fn(root, RUN, 1, None, [inputs["ret1"]], redo, MEMORY)
+    m1_again = memory_stage.memory_update_task.fn(root, RUN, 1, None, [inputs["ret1"]], redo, MEMORY)
     assert m1_again.status == "cached"
     assert {name: _bytes(st, m1_again, name) for name in memory_before} == memory_before
     # a lost memory table is rebuilt identically
     pathlib.Path(st.abspath(m2.file("/memory.parquet").rel_path)).unlink()
-    m2_again = memory_task.memory_update_task.fn(root, RUN, 2, m1, [inputs["ret2"]], t2, MEMORY)
+    m2_again = memory_stage.memory_update_task.fn(root, RUN, 2, m1, [inputs["ret2"]], t2, MEMORY)
     assert m2_again.status == "completed" and _bytes(st, m2_again, "/memory.parquet") == m2_bytes
 
 
-def test_the_sections_default_to_method_6_and_build_the_library_configs() -> None:
-    from r2lpl.model import lpl
-
-    assert train_task.lpl_config(config_lib.LPLConfig(), round_=0) == lpl.LPLConfig()
-    assert train_task.lpl_config(config_lib.LPLConfig(seed=5), round_=2).seed == 7
-    assert memory_task.memory_config(config_lib.MemoryConfig()) == memory_task.MemoryConfig()
-    assert set(config_lib.LPLConfig.model_fields) == {f for f in lpl.LPLConfig.__dataclass_fields__}
-    assert set(config_lib.MemoryConfig.model_fields) == {f for f in memory_task.MemoryConfig.__dataclass_fields__}
+def test_the_sections_default_to_method_6_and_are_the_library_configs() -> None:
+    cfg = config_lib.RunConfig()
+    assert cfg.lpl.for_round(0) == lpl.LPLConfig()
+    assert lpl.LPLConfig(seed=5).for_round(2).seed == 7
+    assert cfg.memory == memory_task.MemoryConfig()
+    assert type(cfg.lpl) is lpl.LPLConfig and type(cfg.memory) is memory_task.MemoryConfig
     tiny = config_lib.load_config(preset="tiny")
     assert tiny.lpl.max_steps is not None and tiny.memory.capacity < 4096
 
@@ -185,7 +184,7 @@ def posixpath_name(rel: str) -> str:
 def test_a_round_without_targets_keeps_the_policy_and_carries_the_memory_over(inputs) -> None:
     root, st = inputs["root"], inputs["st"]
     t1 = train_task.train_task.fn(root, RUN, 1, inputs["base"], [inputs["ret1"].file("/samples.npz")], None, None, LPL)
-    m1 = memory_task.memory_update_task.fn(root, RUN, 1, None, [inputs["ret1"]], t1, MEMORY)
+    m1 = memory_stage.memory_update_task.fn(root, RUN, 1, None, [inputs["ret1"]], t1, MEMORY)
     empty = _retrieve(root, 2, fx.random_samples(3, fx.tiny_library(), 4).take(slice(0, 0)))
     t2 = train_task.train_task.fn(root, RUN, 2, t1.file("/checkpoint.pt"), train_task.samples_of([empty]), m1,
                                   inputs["expert"], LPL)
@@ -193,8 +192,8 @@ def test_a_round_without_targets_keeps_the_policy_and_carries_the_memory_over(in
     before = checkpoint.load_checkpoint(st.abspath(t1.file("/checkpoint.pt").rel_path))[0].state_dict()
     after, _, meta = checkpoint.load_checkpoint(st.abspath(t2.file("/checkpoint.pt").rel_path))
     assert meta["skipped"] and all(np.array_equal(v, after.state_dict()[k]) for k, v in before.items())
-    m2 = memory_task.memory_update_task.fn(root, RUN, 2, m1, [empty], t2, MEMORY)
-    old = {r["sample_id"]: r for r in memory_task.load_memory(root, m1)[0].to_pylist()}
-    new = memory_task.load_memory(root, m2)[0].to_pylist()
+    m2 = memory_stage.memory_update_task.fn(root, RUN, 2, m1, [empty], t2, MEMORY)
+    old = {r["sample_id"]: r for r in memory_stage.load_memory(root, m1)[0].to_pylist()}
+    new = memory_stage.load_memory(root, m2)[0].to_pylist()
     assert {r["sample_id"] for r in new} == set(old)
     assert all(not r["revisited"] and r["difficulty"] == old[r["sample_id"]]["priority"] for r in new)

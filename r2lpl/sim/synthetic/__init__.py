@@ -6,9 +6,9 @@ Public API — road layouts (`layouts`, `intersections`):
 - `make_straight_road`, `make_curved_road`, `make_lane_drop`, `make_merge`,
   `make_pickup_dropoff`, `make_four_way`, `make_t_junction`, `make_city_grid`:
   ``(map_id, rng, **params) -> Layout``.
-- `layout_catalog(seed)`: the fixed named maps (`CATALOG_MAP_IDS`) generators draw from.
+- `layout_catalog(seed)` (`catalog`): the fixed named maps (`CATALOG_MAP_IDS`) generators draw from.
 - `traffic_light_cycle`, `green_phase_offset`, `conflicting_groups`: signal states.
-- `plot_layout(layout, ax)`: matplotlib drawing.
+- `plot_layout(layout, ax)` (`plotting`): matplotlib drawing.
 """
 
 from r2lpl.sim.synthetic.intersections import (
@@ -19,17 +19,16 @@ from r2lpl.sim.synthetic.intersections import (
     make_t_junction,
     traffic_light_cycle,
 )
+from r2lpl.sim.synthetic.catalog import CATALOG_MAP_IDS, layout_catalog
 from r2lpl.sim.synthetic.layouts import (
-    CATALOG_MAP_IDS,
     Layout,
-    layout_catalog,
     make_curved_road,
     make_lane_drop,
     make_merge,
     make_pickup_dropoff,
     make_straight_road,
-    plot_layout,
 )
+from r2lpl.sim.synthetic.plotting import plot_layout
 
 __all__ = [
     "CATALOG_MAP_IDS", "Layout", "conflicting_groups", "green_phase_offset", "layout_catalog",

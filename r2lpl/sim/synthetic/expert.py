@@ -26,6 +26,7 @@ import numpy as np
 
 from r2lpl.sim import pdm
 from r2lpl.sim import planners as planners_lib
+from r2lpl.sim import registry
 from r2lpl.sim import types
 
 EXPERT_PLANNER = "pdm-privileged"
@@ -109,7 +110,7 @@ def _relative_now(obs: planners_lib.Observation, future: types.Trajectory) -> di
 
 def make_planner(name: str) -> planners_lib.Planner:
     """A registered planner; a privileged one gets the objects' logged futures whatever the runner."""
-    planner = planners_lib.make_planner(name)
+    planner = registry.make_planner(name)
     return LoggedFutures(planner) if planner.privileged and name != "log-replay" else planner
 
 

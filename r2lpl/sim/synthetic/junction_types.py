@@ -7,7 +7,7 @@
 - waiting_for_pedestrian_to_cross: people step onto the crosswalk the ego is about to drive
   over (a right or permissive left turn's exit crosswalk, a mid-block crosswalk) as it
   approaches, or cross in front of it while it waits at a red light;
-- stationary_in_traffic (queue at a red light; the jam variant is in `road_types`).
+- `red_light_queue`: stationary_in_traffic at a red light (`road_types` registers the type, with its jam variant).
 Background traffic fills the junction's arms (random movements, right of way, signals),
 more enters at the map edges, and people cross on their walk phase.
 """
@@ -219,12 +219,8 @@ def _park_pickup(b: st.WorldBuilder, rng: np.random.Generator, occupancy: float 
                          int(types.ObjectCategory.VEHICLE), "parked", force=False)
 
 
-@st.register("stationary_in_traffic")
-def stationary_in_traffic(rng, catalog) -> st.Plan:
-    if rng.random() < 0.45:
-        from r2lpl.sim.synthetic import road_types
-
-        return road_types.traffic_jam(rng, catalog)
+def red_light_queue(rng, catalog) -> st.Plan:
+    """stationary_in_traffic at a junction: the ego queued at a red light (road_types registers the type)."""
     entry = catalog.pick(rng, JUNCTION_MAPS)
     b = st.WorldBuilder(entry, rng)
     routes = movement_routes(entry.layout, ("straight", "right_turn", "left_turn"))

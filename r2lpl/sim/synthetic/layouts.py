@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import zlib
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -509,88 +508,3 @@ def make_pickup_dropoff(map_id: str, rng: np.random.Generator, lanes_per_directi
                   layby_lanes=["layby_entry", "layby_bay", "layby_exit"])
     return b.layout(dict(layout="pickup_dropoff", lanes_per_direction=n, lane_width_m=w,
                          speed_limit_mps=limit, layby_start_m=x_fork, layby_length_m=layby_len))
-
-
-# ------------------------------------------------------------------------------- catalog
-
-def _catalog_makers() -> dict[str, tuple[Callable[..., Layout], dict[str, Any]]]:
-    from r2lpl.sim.synthetic import intersections  # junction layouts build on this module
-
-    return {
-        "city-grid-0": (intersections.make_city_grid, {}),
-        "four-way-0": (intersections.make_four_way, {}),
-        "t-junction-0": (intersections.make_t_junction, {}),
-        "highway-0": (make_straight_road, dict(lanes_per_direction=3, speed_limit_mps=29.0,
-                                               length_m=1000.0, sidewalks=False)),
-        "straight-0": (make_straight_road, dict(lanes_per_direction=2, length_m=500.0,
-                                                speed_limit_mps=15.0, sidewalks=True)),
-        "curves-0": (make_curved_road, dict(min_radius_m=15.0)),
-        "merge-0": (make_merge, dict(lanes=2)),
-        "lane-drop-0": (make_lane_drop, {}),
-        "pickup-0": (make_pickup_dropoff, {}),
-    }
-
-
-CATALOG_MAP_IDS: tuple[str, ...] = ("city-grid-0", "four-way-0", "t-junction-0", "highway-0", "straight-0",
-                                     "curves-0", "merge-0", "lane-drop-0", "pickup-0")
-
-
-def layout_catalog(seed: int = 0, names: Sequence[str] | None = None) -> dict[str, Layout]:
-    """The fixed set of named maps scenario generators draw from, built from ``seed``.
-
-    Each map draws from its own generator keyed by (seed, name), so adding a map to the
-    catalog leaves the others unchanged.
-    """
-    makers = _catalog_makers()
-    out = {}
-    for name in names or CATALOG_MAP_IDS:
-        fn, params = makers[name]
-        rng = np.random.default_rng([seed, zlib.crc32(name.encode())])
-        out[name] = fn(name, rng, **params)
-        out[name].meta["catalog_seed"] = seed
-    return out
-
-
-# ------------------------------------------------------------------------------ plotting
-
-_STYLE = {
-    "walkway": dict(facecolor="#e3d7bf", edgecolor="none", zorder=0),
-    "carpark": dict(facecolor="#b9cde3", edgecolor="#6d8fb3", zorder=1),
-    "intersection": dict(facecolor="#d9d9d9", edgecolor="none", zorder=1),
-    "lane": dict(facecolor="#bdbdbd", edgecolor="#ffffff", linewidth=0.4, zorder=2),
-    "lane_connector": dict(facecolor="#cfcfcf", edgecolor="none", alpha=0.6, zorder=2),
-    "crosswalk": dict(facecolor="none", edgecolor="#ffffff", hatch="|||", linewidth=0.5, zorder=4),
-    "stop_line": dict(facecolor="#d62728", edgecolor="#d62728", zorder=5),
-}
-
-
-def _fill(ax, geom, **style) -> None:
-    from matplotlib.patches import Polygon as PolygonPatch
-
-    for poly in polygon_parts(geom, min_area_m2=0.0):
-        ax.add_patch(PolygonPatch(np.asarray(poly.exterior.coords), closed=True, **style))
-
-
-def plot_layout(layout: Layout, ax, show_centerlines: bool = True) -> None:
-    """Draw lanes, connectors, crosswalks, walkways, stop lines and car parks on ``ax``."""
-    for area in layout.map.areas:
-        if area.kind in ("walkway", "carpark", "intersection"):
-            _fill(ax, area.geometry, **_STYLE[area.kind])
-    for lane in layout.map.lanes:
-        ring = np.concatenate([lane.left_boundary, lane.right_boundary[::-1]])
-        _fill(ax, shapely.Polygon(ring), **_STYLE[lane.kind])
-    if show_centerlines:
-        for lane in layout.map.lanes:
-            c = lane.centerline
-            color = "#1f77b4" if lane.kind == "lane" else "#ff7f0e"
-            ax.plot(c[:, 0], c[:, 1], color=color, linewidth=0.5, zorder=3)
-            mid = len(c) // 2
-            d = c[min(mid + 1, len(c) - 1)] - c[mid - 1 if mid else 0]
-            ax.annotate("", xy=c[mid] + 0.1 * d, xytext=c[mid],
-                        arrowprops=dict(arrowstyle="-|>", color=color, lw=0.5), zorder=3)
-    for area in layout.map.areas:
-        if area.kind in ("crosswalk", "stop_line"):
-            _fill(ax, area.geometry, **_STYLE[area.kind])
-    ax.set_aspect("equal")
-    ax.autoscale_view()
-    ax.set_title(layout.map_id)

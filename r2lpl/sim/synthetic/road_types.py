@@ -497,6 +497,14 @@ def traversing_pickup_dropoff(rng, catalog) -> st.Plan:
 # ------------------------------------------------------------------------------ jams
 
 
+@st.register("stationary_in_traffic")
+def stationary_in_traffic(rng, catalog) -> st.Plan:
+    """A stopped queue on a road (`traffic_jam`), or at a red light (`junction_types.red_light_queue`)."""
+    if rng.random() < 0.45:
+        return traffic_jam(rng, catalog)
+    return jt.red_light_queue(rng, catalog)
+
+
 def traffic_jam(rng, catalog) -> st.Plan:
     """stationary_in_traffic on a road: a stopped queue ahead of the ego that may start moving."""
     b, lanes, path, _, _, limit = ego_on_lane(rng, catalog, ("straight-0", "highway-0", "city-grid-0"), (0.3, 0.3))

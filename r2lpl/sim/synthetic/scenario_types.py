@@ -548,8 +548,7 @@ def register(scenario_type: str):
 
 
 def builders() -> dict[str, Builder]:
-    """Every type's generator (importing the modules that register them)."""
-    from r2lpl.sim.synthetic import junction_types, road_types  # noqa: F401
-
+    """Every type's generator (world imports the modules that register them: junction_types,
+    road_types; this module imports neither, so no import runs back up to it)."""
     assert set(BUILDERS) == set(types.SCENARIO_TYPES), sorted(set(types.SCENARIO_TYPES) - set(BUILDERS))
     return BUILDERS

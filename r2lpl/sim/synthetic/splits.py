@@ -22,14 +22,17 @@ from __future__ import annotations
 import collections
 import dataclasses
 import time
-from typing import Callable
+import typing
+from typing import Callable, Literal
 
 from r2lpl import parallel
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import types
-from r2lpl.sim.synthetic import layouts, world
+from r2lpl.sim.synthetic import catalog as catalog_lib
+from r2lpl.sim.synthetic import world
 
-SPLITS = ("synth-val", "synth-random", "synth-hard", "synth-train")
+Split = Literal["synth-val", "synth-random", "synth-hard", "synth-train"]
+SPLITS = typing.get_args(Split)
 SPLIT_CODES = {"synth-train": 1, "synth-val": 2, "synth-random": 3, "synth-hard": 4}
 CATALOG_SEEDS = (0, 1, 2)  # three "cities"
 # Val14-like counts: the frequent urban types at 100, the rarer ones fewer (1118 in all)
@@ -152,7 +155,7 @@ def _chunks(counts: dict[str, int], chunk_size: int) -> list[list[tuple[str, int
 
 def build_maps(catalog_seeds: tuple[int, ...], workers: int = 1) -> None:
     """Every catalog map of the split as a RoadMap in this process (in parallel with workers > 1)."""
-    keys = [(s, n) for s in catalog_seeds for n in layouts.CATALOG_MAP_IDS if (s, n) not in world._ENTRIES]
+    keys = [(s, n) for s in catalog_seeds for n in catalog_lib.CATALOG_MAP_IDS if (s, n) not in world._ENTRIES]
     if workers > 1 and len(keys) > 1:
         entries = parallel.map_ordered(_build_entry, [(k,) for k in keys], min(workers, len(keys)))
         world._ENTRIES.update(zip(keys, entries))

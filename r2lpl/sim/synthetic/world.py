@@ -31,7 +31,9 @@ import numpy as np
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import planners as planners_lib
 from r2lpl.sim import runner, types
-from r2lpl.sim.synthetic import expert, layouts, scenario_types, situations
+from r2lpl.sim.synthetic import catalog as catalog_lib
+from r2lpl.sim.synthetic import expert, scenario_types, situations
+from r2lpl.sim.synthetic import junction_types, road_types  # noqa: F401  (they register their scenario types)
 from r2lpl.sim.synthetic import traffic as traffic_lib
 
 CURRENT_STEP = 20  # 2 s of history at 0.1 s (METRICS.md)
@@ -65,7 +67,7 @@ def map_entry(catalog_seed: int, name: str) -> scenario_types.MapEntry:
     """A catalog map renamed ``c{seed}-{name}`` with its RoadMap, built once per process."""
     key = (int(catalog_seed), name)
     if key not in _ENTRIES:
-        layout = layouts.layout_catalog(int(catalog_seed), names=[name])[name]
+        layout = catalog_lib.layout_catalog(int(catalog_seed), names=[name])[name]
         map_id = map_id_for(catalog_seed, name)
         data = types.MapData(map_id, layout.map.lanes, layout.map.areas)
         layout = dataclasses.replace(layout, map=data)

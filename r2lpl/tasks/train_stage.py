@@ -18,32 +18,23 @@ seeds with ``seed + r`` so rounds draw different shuffles and negatives.
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, Mapping, Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import pyarrow as pa
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
+from r2lpl import configs
 from r2lpl.storage import schemas
 from r2lpl.tasks import common
 from r2lpl.tasks import memory as memory_task
+from r2lpl.tasks import memory_stage
 
 if TYPE_CHECKING:
-    from r2lpl.pipeline import config as config_lib
-
-STAGE = "train"
-
-
-def lpl_config(section: "config_lib.LPLConfig | Mapping | None", round_: int = 0):
-    """model.lpl.LPLConfig from the run config's ``lpl`` section (fields of the same names),
-    seeded ``seed + round_``."""
     from r2lpl.model import lpl
 
-    values = {} if section is None else (section.key_section() if hasattr(section, "key_section") else dict(section))
-    names = {f.name for f in dataclasses.fields(lpl.LPLConfig)}
-    cfg = lpl.LPLConfig(**{k: v for k, v in values.items() if k in names})
-    return dataclasses.replace(cfg, seed=cfg.seed + int(round_))
+STAGE = "train"
 
 
 def _load_samples(st, refs: Sequence[common.ArtifactRef]):
@@ -68,22 +59,21 @@ def sample_losses_table(result, new_ids: Sequence[str], memory_ids: Sequence[str
 
 def train_policy(root: str, run: str, round_: int, checkpoint: common.ArtifactRef,
                  targets: Sequence[common.ArtifactRef], memory, expert: common.ArtifactRef | None,
-                 cfg_section) -> common.StageResult:
+                 cfg: "lpl.LPLConfig") -> common.StageResult:
     """The resumable ``train`` stage of round ``round_`` (see the module docstring).
 
     checkpoint: π_{r-1}; targets: the round's sample files (.npz, model.samples); memory: the
-    previous `memory.memory_update_task` result (or its two refs), None in round 1 or without
-    memory; expert: an expert-state sample file, None for no expert mix; cfg_section: the run
-    config's ``lpl`` section.
+    previous `memory_stage.memory_update_task` result (or its two refs), None in round 1 or without
+    memory; expert: an expert-state sample file, None for no expert mix; cfg: the run config's
+    ``lpl`` section (round r trains with `LPLConfig.for_round`).
     """
     from r2lpl.model import checkpoint as checkpoint_lib
     from r2lpl.model import lpl
 
     st, cat = common.open_store(str(root))
-    cfg = lpl_config(cfg_section, round_)
-    memory_files = list(memory_task.memory_refs(memory)) if memory is not None else []
-    section = {} if cfg_section is None else (cfg_section.key_section() if hasattr(cfg_section, "key_section")
-                                              else dict(cfg_section))
+    section = configs.key_section(cfg)
+    cfg = cfg.for_round(round_)
+    memory_files = list(memory_stage.memory_refs(memory)) if memory is not None else []
     inputs = [checkpoint.sha256, *(t.sha256 for t in targets), *(f.sha256 for f in memory_files),
               *([expert.sha256] if expert is not None else [])]
 
@@ -94,7 +84,7 @@ def train_policy(root: str, run: str, round_: int, checkpoint: common.ArtifactRe
                                            for s, t in zip(new.scenario_id.tolist(), new.step.tolist())])
         mem_samples, response, memory_ids = None, None, []
         if memory is not None and cfg.replay_on:
-            table, mem_samples = memory_task.load_memory(root, memory)
+            table, mem_samples = memory_stage.load_memory(root, memory)
             response = lpl.StoredResponse(*memory_task.memory_response(table))
             memory_ids = table.column("sample_id").to_pylist()
         expert_set = _load_samples(st, [expert]) if expert is not None else None
@@ -166,9 +156,9 @@ def samples_of(results: Sequence[common.StageResult]) -> list[common.ArtifactRef
 @task(name="lpl-train", cache_policy=NO_CACHE)
 def train_task(root: str, run: str, round_: int, checkpoint: common.ArtifactRef,
                targets: list[common.ArtifactRef], memory: "common.StageResult | None",
-               expert: common.ArtifactRef | None, cfg_section: "config_lib.LPLConfig") -> common.StageResult:
+               expert: common.ArtifactRef | None, cfg: "lpl.LPLConfig") -> common.StageResult:
     """METHOD.md §6 training of round ``round_`` → train/checkpoint.pt + train/sample_losses.parquet."""
-    return train_policy(root, run, round_, checkpoint, targets, memory, expert, cfg_section)
+    return train_policy(root, run, round_, checkpoint, targets, memory, expert, cfg)
 
 
 def checkpoint_of(result: common.StageResult) -> common.ArtifactRef:

@@ -1,6 +1,7 @@
 """Stage `evaluate`: closed-loop metrics of planners on the run's set, fanned out over shards.
 
-1. `plan_shards`: the set cut into deterministic shards (by map, then scenario id);
+1. `common.plan_shards` (task: `scenarios.plan_shards_task`): the set cut into deterministic
+   shards (by map, then scenario id);
 2. `evaluate_shard` (one per planner x protocol x shard, `.map`-ed by the flow): the shard's
    metric rows, written atomically to
    ``<run>/round=<r>/evaluate-shard/rows-<split>.<NR|R>.<planner>.<i>.parquet`` and registered
@@ -21,9 +22,10 @@ planner's (the expert, idm, ...) ``reference``.
 
 from __future__ import annotations
 
+import dataclasses
 import posixpath
 import re
-from typing import TYPE_CHECKING, Sequence
+from typing import Annotated, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -31,14 +33,12 @@ import pydantic
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
+from r2lpl import configs
 from r2lpl.sim import evaluation
 from r2lpl.sim import runner as sim_runner
 from r2lpl.storage import schemas
 from r2lpl.tasks import common
-from r2lpl.tasks import scenarios as scenarios_task
-
-if TYPE_CHECKING:
-    from r2lpl.pipeline import config as config_lib
+from r2lpl.tasks import scenarios_stage as scenarios_task
 
 STAGE = "evaluate"
 SHARD_STAGE = "evaluate-shard"
@@ -46,6 +46,22 @@ SHARD_NAME = "rows"  # not a view's table name: shard files never show in the `m
 PROTOCOLS = {"log": "NR", "idm": "R"}  # agents mode -> the papers' protocol name
 CHECKPOINT_PREFIX = "checkpoint:"
 _SAFE = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+@configs.stage_config
+class EvaluateConfig:
+    """Closed-loop evaluation: every planner x agents mode, the set cut into shards."""
+
+    planners: Annotated[list[str], configs.field(
+        "planners evaluated besides the round's policy (log-replay, idm, pdm, ...)", min_length=1)
+    ] = dataclasses.field(default_factory=lambda: ["pdm", "idm"])
+    controller: Annotated[sim_runner.Controller, configs.field("the ego tracker")] = "lqr"
+    agents: Annotated[list[sim_runner.AgentMode], configs.field(
+        "log = non-reactive (NR), idm = reactive (R)", min_length=1)] = dataclasses.field(
+        default_factory=lambda: ["log", "idm"])
+    batch_size: Annotated[int, configs.field("scenarios simulated in lockstep", ge=1)] = 64
+    shards: Annotated[int, configs.field(
+        "units of parallel (and resumable) work per planner x agents", ge=1)] = 4
 
 
 class EvalCase(pydantic.BaseModel):
@@ -74,25 +90,11 @@ class EvalCase(pydantic.BaseModel):
         return f"{self.planner}/{self.controller}/{self.protocol}"
 
 
-class Shard(pydantic.BaseModel):
-    """A fixed slice of the set: shard ``index`` of ``count``, its scenario ids in order."""
-
-    model_config = pydantic.ConfigDict(frozen=True)
-
-    index: int
-    count: int
-    scenario_ids: tuple[str, ...]
-
-    @property
-    def sha256(self) -> str:
-        return common.digest(self.scenario_ids)
-
-
 class ShardMetrics(pydantic.BaseModel):
     model_config = pydantic.ConfigDict(frozen=True)
 
     case: EvalCase
-    shard: Shard
+    shard: common.Shard
     file: common.ArtifactRef
     status: str
 
@@ -106,18 +108,10 @@ class EvaluationRef(pydantic.BaseModel):
     summary: dict
 
 
-def cases(cfg: "config_lib.EvaluateConfig") -> list[EvalCase]:
+def cases(cfg: EvaluateConfig) -> list[EvalCase]:
     """Every planner x agents mode of the section, in config order."""
     return [EvalCase(planner=p, controller=cfg.controller, agents=a, batch_size=cfg.batch_size)
             for p in cfg.planners for a in cfg.agents]
-
-
-def plan_shards(index: Sequence[tuple[str, str]], count: int) -> list[Shard]:
-    """Scenarios sorted by (map_id, scenario_id), cut into ``count`` contiguous near-equal shards
-    (fewer if the set is smaller); depends on the set and ``count`` only."""
-    ids = [sid for _, sid in sorted(index)]
-    parts = [p for p in np.array_split(np.arange(len(ids)), max(1, min(count, len(ids)))) if len(p)]
-    return [Shard(index=i, count=len(parts), scenario_ids=tuple(ids[j] for j in p)) for i, p in enumerate(parts)]
 
 
 def planner_role(planner: str) -> str:
@@ -141,13 +135,16 @@ def sim_planner(st, planner: str) -> str:
 
 def shard_rows(scenario_set, case: EvalCase) -> pa.Table:
     """The `metrics` table rows (storage.schemas) of one shard, in the shard's order."""
+    from r2lpl.model import policy
+
+    policy.register()  # the round's policy is the planner checkpoint:PATH
     cfg = sim_runner.SimConfig(controller=case.controller, agents=case.agents)
     table = evaluation.evaluate_set(scenario_set, case.planner, cfg, batch_size=case.batch_size,
                                     on_batch=common.progress(len(scenario_set), "scenarios")).table
     return schemas.conform("metrics", table)
 
 
-def evaluate_shard(root: str, run: str, round_: int, scen: scenarios_task.ScenarioSetRef, shard: Shard,
+def evaluate_shard(root: str, run: str, round_: int, scen: scenarios_task.ScenarioSetRef, shard: common.Shard,
                    case: EvalCase, extra_inputs: Sequence[str] = ()) -> ShardMetrics:
     """Resume-or-compute one shard's metric rows."""
     st, cat = common.open_store(root)
@@ -176,7 +173,7 @@ def scores_row(table: pa.Table, split: str, case: EvalCase) -> dict:
             "score": s["score"], **{f"mean_{k}": v for k, v in s["metrics"].items()}}
 
 
-def merge_metrics(root: str, run: str, round_: int, cfg: "config_lib.EvaluateConfig",
+def merge_metrics(root: str, run: str, round_: int, cfg: EvaluateConfig,
                   scen: scenarios_task.ScenarioSetRef, shards: Sequence[ShardMetrics],
                   stage: str = STAGE) -> EvaluationRef:
     """Resume-or-write the round's metrics tables and scores rows from every shard (under the
@@ -201,7 +198,7 @@ def merge_metrics(root: str, run: str, round_: int, cfg: "config_lib.EvaluateCon
                                    file=st.write_parquet(rel, scores), key=key))
         return out
 
-    res = common.run_stage(root, run=run, round_=round_, stage=stage, section=cfg.key_section(), inputs=inputs,
+    res = common.run_stage(root, run=run, round_=round_, stage=stage, section=configs.key_section(cfg), inputs=inputs,
                            compute=compute, shard=scen.name, label=f"evaluate merge ({len(shards)} shards)")
     scores_ref = next(f for f in res.files if posixpath.basename(f.rel_path).startswith("scores"))
     metrics_refs = tuple(sorted((f for f in res.files if f != scores_ref), key=lambda f: f.rel_path))
@@ -285,22 +282,16 @@ def backward_transfer(root: str, run: str, round_: int, evaluation: EvaluationRe
 # ----------------------------------------------------------------------------- Prefect tasks
 
 
-@task(name="plan-shards", cache_policy=NO_CACHE)
-def plan_shards_task(root: str, scen: scenarios_task.ScenarioSetRef, count: int) -> list[Shard]:
-    """Cut the set into deterministic shards."""
-    return plan_shards(scenarios_task.scenario_index(root, scen), count)
-
-
 @task(name="evaluate-shard", cache_policy=NO_CACHE,
       task_run_name="evaluate-{case.planner}-{case.agents}-shard-{shard.index}")
-def evaluate_shard_task(root: str, run: str, round_: int, scen: scenarios_task.ScenarioSetRef, shard: Shard,
+def evaluate_shard_task(root: str, run: str, round_: int, scen: scenarios_task.ScenarioSetRef, shard: common.Shard,
                         case: EvalCase, extra_inputs: Sequence[str] = ()) -> ShardMetrics:
     """Metrics of one shard (reused when its artifact is complete)."""
     return evaluate_shard(root, run, round_, scen, shard, case, extra_inputs)
 
 
 @task(name="merge-metrics", cache_policy=NO_CACHE)
-def merge_metrics_task(root: str, run: str, round_: int, cfg: "config_lib.EvaluateConfig",
+def merge_metrics_task(root: str, run: str, round_: int, cfg: EvaluateConfig,
                        scen: scenarios_task.ScenarioSetRef, shards: list[ShardMetrics],
                        stage: str = STAGE) -> EvaluationRef:
     """The round's metrics table and scores rows."""

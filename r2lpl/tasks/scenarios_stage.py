@@ -7,25 +7,53 @@ store must be a shared path) and key on `ScenarioSetRef.sha256`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
+import pathlib
 import posixpath
-from typing import TYPE_CHECKING
+from typing import Annotated, ClassVar, Optional
 
 import pydantic
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
+from r2lpl import configs
 from r2lpl.sim import format as fmt
 from r2lpl.sim import types
 from r2lpl.sim.synthetic import splits
 from r2lpl.tasks import common
 
-if TYPE_CHECKING:  # sections are defined by the pipeline; tasks only read their fields
-    from r2lpl.pipeline import config as config_lib
-
 STAGE = "scenarios"
 SCENARIOS_ROUND = 0  # sets belong to the run, not to a round
+
+
+@configs.stage_config
+class ScenariosConfig:
+    """Which scenario set: a synthetic split (generated, seeded), or a FORMAT.md folder."""
+
+    split: Annotated[splits.Split, configs.field("the synthetic split to generate")] = "synth-random"
+    num: Annotated[Optional[int], configs.field("scenarios per type; None: the split's", ge=1)] = 1
+    seed: Annotated[int, configs.field("split seed: same seed, byte-identical files", ge=0)] = 0
+    scenario_types: Annotated[Optional[list[str]], configs.field(
+        "a subset of the 14 scenario types (small sets); None: all")] = None
+    catalog_seeds: Annotated[list[int], configs.field("the \"cities\" the maps come from")] = dataclasses.field(
+        default_factory=lambda: list(splits.CATALOG_SEEDS))
+    path: Annotated[Optional[str], configs.field("an existing scenario set folder instead of generating")] = None
+    workers: Annotated[int, configs.field("worker processes generating the set", ge=1)] = 1
+    not_keyed: ClassVar[tuple[str, ...]] = ("workers",)
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.scenario_types or ()) - set(types.SCENARIO_TYPES))
+        if unknown:
+            raise ValueError(f"unknown scenario types {unknown}")
+
+    @property
+    def set_name(self) -> str:
+        """Folder name of the set in the store: the split (and seed), or the source folder's name."""
+        if self.path:
+            return pathlib.Path(self.path).name or "scenarios"
+        return self.split if not self.seed else f"{self.split}-s{self.seed}"
 
 
 class ScenarioSetRef(pydantic.BaseModel):
@@ -43,7 +71,7 @@ class ScenarioSetRef(pydantic.BaseModel):
         return common.digest(f"{posixpath.basename(f.rel_path)}:{f.sha256}" for f in self.files)
 
 
-def build_set(cfg: config_lib.ScenariosConfig) -> types.ScenarioSet:
+def build_set(cfg: ScenariosConfig) -> types.ScenarioSet:
     """The set the section asks for: a folder read (and validated), or a synthetic split."""
     if cfg.path:
         return fmt.read_scenario_set(cfg.path)[0]
@@ -52,7 +80,7 @@ def build_set(cfg: config_lib.ScenariosConfig) -> types.ScenarioSet:
                                  catalog_seeds=tuple(cfg.catalog_seeds))
 
 
-def _source_hashes(cfg: config_lib.ScenariosConfig) -> list[str]:
+def _source_hashes(cfg: ScenariosConfig) -> list[str]:
     """A copied-in folder is an input: its files' hashes go into the key."""
     if not cfg.path:
         return []
@@ -67,7 +95,7 @@ def _source_hashes(cfg: config_lib.ScenariosConfig) -> list[str]:
     return out
 
 
-def make_scenarios(root: str, run: str, cfg: config_lib.ScenariosConfig) -> ScenarioSetRef:
+def make_scenarios(root: str, run: str, cfg: ScenariosConfig) -> ScenarioSetRef:
     """Resume-or-build the set, write it into the store and register every file."""
     st, cat = common.open_store(root)
     # the stage folder of the store layout, then one folder per set (FORMAT.md files inside)
@@ -86,7 +114,7 @@ def make_scenarios(root: str, run: str, cfg: config_lib.ScenariosConfig) -> Scen
                                             file=common.file_of(st, rel, rows), key=key))
         return refs
 
-    res = common.run_stage(root, run=run, round_=SCENARIOS_ROUND, stage=STAGE, section=cfg.key_section(),
+    res = common.run_stage(root, run=run, round_=SCENARIOS_ROUND, stage=STAGE, section=configs.key_section(cfg),
                            inputs=_source_hashes(cfg), compute=compute, shard=cfg.set_name,
                            label=f"scenarios {cfg.set_name}")
     files = tuple(sorted(res.files, key=lambda f: f.rel_path))
@@ -129,6 +157,12 @@ def scenario_index(root: str, ref: ScenarioSetRef) -> list[tuple[str, str]]:
 
 
 @task(name="scenarios", cache_policy=NO_CACHE, task_run_name="scenarios-{cfg.split}")
-def scenarios_task(root: str, run: str, cfg: config_lib.ScenariosConfig) -> ScenarioSetRef:
+def scenarios_task(root: str, run: str, cfg: ScenariosConfig) -> ScenarioSetRef:
     """Make (or find) the run's scenario set."""
     return make_scenarios(root, run, cfg)
+
+
+@task(name="plan-shards", cache_policy=NO_CACHE)
+def plan_shards_task(root: str, scen: ScenarioSetRef, count: int) -> list[common.Shard]:
+    """Cut the set into deterministic shards."""
+    return common.plan_shards(scenario_index(root, scen), count)
