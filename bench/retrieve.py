@@ -26,7 +26,7 @@ _common.single_core()
 from r2lpl.model import anchors  # noqa: E402
 from r2lpl.sim import maps, runner, scorer  # noqa: E402
 from r2lpl.sim import registry
-from r2lpl.tasks import mine, retrieve  # noqa: E402
+from r2lpl.tasks import mine, retrieve, retrieve_rollout  # noqa: E402
 
 
 def fan_library(k: int = 1024) -> anchors.AnchorLibrary:
@@ -62,7 +62,7 @@ def mined_states(num_scenarios: int, num_frames: int) -> tuple[runner.Simulation
 
 def run(result, rows, steps, library, controller: str) -> dict:
     cfg = retrieve.RetrievalConfig(controller=controller)
-    scenes = [retrieve.restore_scene(result.batch, s, result.ego_states[r, s], row=r) for r, s in zip(rows, steps)]
+    scenes = [retrieve_rollout.restore_scene(result.batch, s, result.ego_states[r, s], row=r) for r, s in zip(rows, steps)]
     retrieve.retrieve_target(scenes[0], library, cfg)  # warm-up: map grids, caches
     timings: dict[str, float] = {}
     wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -78,7 +78,7 @@ def run(result, rows, steps, library, controller: str) -> dict:
         scorer.rollout_candidates(sc.ego_state, amap[ids], library.times_s, 40, 0.1, controller)
         sim_s += time.perf_counter() - t0
     n = len(scenes)
-    counts = retrieve.count_outcomes(outcomes)
+    counts = retrieve_rollout.count_outcomes(outcomes)
     ms = {k: 1e3 * v / n for k, v in timings.items()}
     ms["simulate"] = 1e3 * sim_s / n
     ms["q"] = ms["score"] - ms["simulate"]

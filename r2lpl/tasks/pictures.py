@@ -22,6 +22,7 @@ import pyarrow as pa
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.sim import geometry, maps as maps_lib, render, types
 from r2lpl.tasks import retrieve as retrieve_lib
+from r2lpl.tasks import retrieve_rollout
 
 plt = render.plt
 mpatches = render.mpatches
@@ -33,7 +34,7 @@ def candidate_scores(row: dict, scenario: types.Scenario, road_map: maps_lib.Roa
     """METHOD.md §5 steps 2-5 again at a ``targets`` row's state: (preselected ids (C,), Q (C,),
     y (C,), the scene) — the numbers the stored top-256 target was cut from (mode r2)."""
     state = np.asarray(row["ego_state"], np.float64)
-    scene = retrieve_lib.restore_scene(scenario, int(row["step"]), state, road_map=road_map)
+    scene = retrieve_rollout.restore_scene(scenario, int(row["step"]), state, road_map=road_map)
     dev = retrieve_lib.scene_deviation(scene)
     cls = retrieve_lib.RecoverabilityClass(int(retrieve_lib.deviation_class(dev, cfg)))
     anchors_map = anchors_lib.to_map_frame(library.poses, state[:3])

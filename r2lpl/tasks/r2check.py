@@ -30,7 +30,7 @@ from r2lpl.sim import runner as runner_lib
 from r2lpl.sim import types
 from r2lpl.tasks import mine as mine_lib
 from r2lpl.tasks import retrieve as retrieve_lib
-from r2lpl.tasks import retrieve_stage
+from r2lpl.tasks import retrieve_rollout
 from r2lpl.tasks import rollout as rollout_lib
 
 RESIM_SCHEMA = pa.schema([
@@ -65,7 +65,7 @@ class R2CheckResult:
 # ----------------------------------------------------------------------------- re-simulation
 
 
-def resimulate(ctx: retrieve_stage.BatchContext, rows: np.ndarray, steps: np.ndarray, anchor_ids: np.ndarray,
+def resimulate(ctx: retrieve_rollout.BatchContext, rows: np.ndarray, steps: np.ndarray, anchor_ids: np.ndarray,
                library: anchors_lib.AnchorLibrary, horizon_steps: int = 40, off_road_m: float = 0.5
                ) -> tuple[np.ndarray, np.ndarray]:
     """From the rollout's ego state at (row, aligned step) pairs (M,), hold anchor ``anchor_ids``
@@ -83,7 +83,7 @@ def resimulate(ctx: retrieve_stage.BatchContext, rows: np.ndarray, steps: np.nda
     times = anchors_lib.ANCHOR_TIMES_S.astype(np.float64)
     for k in range(h):
         states[:, k + 1] = controller_lib.track(states[:, k], plans, times - k * dt, dt)
-    wins = [retrieve_lib._window(batch.log.map(lambda a, r=r: a[r]), int(t), h + 1) for r, t in zip(rows, steps)]
+    wins = [retrieve_rollout.log_window(batch.log.map(lambda a, r=r: a[r]), int(t), h + 1) for r, t in zip(rows, steps)]
     window = types.Trajectory(*(np.stack([getattr(w, f.name) for w in wins])
                                 for f in dataclasses.fields(types.Trajectory)))  # (M, N, H+1) logged, from now
     valid = (steps[:, None] + np.arange(h + 1)[None]) < batch.end[rows][:, None]
@@ -115,8 +115,8 @@ def check_chunk(scenarios: Sequence[types.Scenario], road_maps: dict, policy: An
     out = rollout_lib.rollout_policy(scenarios, road_maps, policy, cfg.rollout, mining=cfg.mining)
     mined = mine_lib.mined_table(out.steps, cfg.mining)
     feature_cfg = policy.model.cfg.features if hasattr(policy, "model") else None
-    contexts = retrieve_stage.rebuild_batches(scenarios, road_maps, out.steps, out.events)
-    targets, samples, _ = retrieve_stage.retrieve_frames(
+    contexts = retrieve_rollout.rebuild_batches(scenarios, road_maps, out.steps, out.events)
+    targets, samples, _ = retrieve_rollout.retrieve_frames(
         scenarios, road_maps, out.steps, out.events, mined, library, cfg.retrieval, feature_cfg, contexts=contexts) \
         if feature_cfg is not None else _targets_only(scenarios, road_maps, out, mined, library, cfg, contexts)
     rows = []
@@ -150,7 +150,7 @@ def _targets_only(scenarios, road_maps, out, mined, library, cfg, contexts):
     from r2lpl.model import planner as planner_lib
 
     feats = planner_lib.PlannerConfig.preset("tiny").features
-    return retrieve_stage.retrieve_frames(scenarios, road_maps, out.steps, out.events, mined, library,
+    return retrieve_rollout.retrieve_frames(scenarios, road_maps, out.steps, out.events, mined, library,
                                           cfg.retrieval, feats, contexts=contexts)
 
 
@@ -209,7 +209,7 @@ def summarise(mined: pa.Table, targets: pa.Table, resim: pa.Table, cfg: R2CheckC
     by_class = {c.name.lower(): {"frames": sum(x["state_class"] == c.name.lower() for x in t),
                                  "kept": sum(x["state_class"] == c.name.lower() and not x["discarded"] for x in t)}
                 for c in retrieve_lib.RecoverabilityClass}
-    counts = retrieve_stage.counts_from_targets(targets)
+    counts = retrieve_rollout.counts_from_targets(targets)
 
     def rates(rows: list) -> dict:
         return {"frames": len(rows),

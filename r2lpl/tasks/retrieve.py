@@ -1,6 +1,6 @@
 """Target retrieval at mined rollout states (METHOD.md §5, R² part 2), and the RoaD-style baseline.
 
-For one mined state s^pi_t (`restore_scene`: the rollout's ego state in the logged scene at
+For one mined state s^pi_t (`retrieve_rollout.restore_scene`: the rollout's ego state in the logged scene at
 that step), `retrieve_target` reads as METHOD.md §5's steps:
 
 1. deviation   — `state_deviation` from the log at the same time, `deviation_class`;
@@ -36,7 +36,6 @@ from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import targets as targets_lib
 from r2lpl.sim import controller as controller_lib
 from r2lpl.sim import maps as maps_lib
-from r2lpl.sim import runner as runner_lib
 from r2lpl.sim import scorer as scorer_lib
 from r2lpl.sim import types
 
@@ -197,61 +196,6 @@ class Unrecoverable:
 
 
 Outcome = Union[RetrievedTarget, Unrecoverable]
-
-
-# ----------------------------------------------------------------------------- the scene
-
-
-def restore_scene(source: runner_lib.SimBatch | types.Scenario, step: int, ego_state: np.ndarray,
-                  ego_history: types.Trajectory | None = None, row: int = 0,
-                  road_map: maps_lib.RoadMap | None = None, route: maps_lib.ReferencePath | None = None
-                  ) -> SceneState:
-    """The logged scene at ``step`` around the rollout's ego (METHOD.md §5: "restore the scene at
-    the rollout's ego state and history"): objects' logged futures (NR), map, route and the
-    logged expert future. ``source`` is a SimBatch (``row``, aligned ``step``) or a Scenario
-    (its own ``step``; give ``road_map``, the route defaults to the scenario's)."""
-    if isinstance(source, runner_lib.SimBatch):
-        log = source.log.map(lambda a: a[row])  # (N, T)
-        categories = np.asarray(source.categories[row])
-        road_map = source.maps[row]
-        route = source.routes[row] if route is None else route
-        scenario_id, dt = source.scenario_ids[row], source.dt
-    else:
-        if road_map is None:
-            raise ValueError(f"restore_scene(scenario {source.scenario_id!r}): pass its road_map")
-        log, categories = source.tracks, np.asarray(source.categories)
-        route = runner_lib.route_reference_path(source, road_map) if route is None else route
-        scenario_id, dt = source.scenario_id, source.dt
-    window = _window(log, step, SCORE_HORIZON_STEPS + 1)  # (N, 41)
-    agents = window.map(lambda a: a[1:])
-    ego = window.map(lambda a: a[0])
-    x, y = controller_lib.center_to_rear_axle(ego.x, ego.y, ego.heading)
-    expert = np.stack([x, y, ego.heading], -1)
-    return SceneState(scenario_id, int(step), np.asarray(ego_state, dtype=np.float64), ego_history, agents,
-                      categories[1:], road_map, route, expert, np.hypot(ego.vx, ego.vy), ego.valid.copy(), dt)
-
-
-def _window(tr: types.Trajectory, start: int, length: int) -> types.Trajectory:
-    """Steps start … start+length-1 of (N, T) tracks, invalid (zeros) past the end."""
-    def take(a: np.ndarray) -> np.ndarray:
-        out = np.zeros(a.shape[:-1] + (length,), a.dtype)
-        part = a[..., start:start + length]
-        out[..., :part.shape[-1]] = part
-        return out
-    return tr.map(take)
-
-
-def ego_history_at(ego: types.Trajectory, row: int, step: int, history_steps: int = runner_lib.HISTORY_STEPS
-                   ) -> types.Trajectory:
-    """(1, history_steps + 1) ego box history of a rollout row up to ``step`` (invalid before 0)."""
-    lo = step - history_steps
-    def take(a: np.ndarray) -> np.ndarray:
-        a = a[row]
-        out = np.zeros(a.shape[:-1] + (history_steps + 1,), a.dtype)
-        part = a[..., max(lo, 0):step + 1]
-        out[..., history_steps + 1 - part.shape[-1]:] = part
-        return out
-    return ego.map(take)
 
 
 # ----------------------------------------------------------------------------- 1. deviation
@@ -499,41 +443,3 @@ class _Clock:
             now = time.perf_counter()
             self.timings[name] = self.timings.get(name, 0.0) + now - self.t
             self.t = now
-
-
-# ----------------------------------------------------------------------------- many mined states
-
-
-@dataclasses.dataclass(frozen=True)
-class RetrievalCounts:
-    """Frames in and out of retrieval: every discarded frame is counted with its reason."""
-
-    mined: int
-    retrieved: int
-    unrecoverable: dict[str, int]  # reason key -> frames (every key of UNRECOVERABLE_REASONS)
-    by_class: dict[str, int]  # class name -> retrieved frames
-
-
-def retrieve_mined(result: runner_lib.SimulationResult, rows: np.ndarray, steps: np.ndarray,
-                   library: anchors_lib.AnchorLibrary, cfg: RetrievalConfig = RetrievalConfig(),
-                   timings: dict[str, float] | None = None) -> tuple[list[Outcome], RetrievalCounts]:
-    """`retrieve_target` at mined (row, step) pairs of a simulated batch (e.g. `mine.MinedFrames`'
-    ``row`` / ``step``), one outcome per frame in order, and the counts."""
-    outcomes: list[Outcome] = []
-    for row, step in zip(np.asarray(rows).tolist(), np.asarray(steps).tolist()):
-        scene = restore_scene(result.batch, step, result.ego_states[row, step],
-                              ego_history_at(result.ego, row, step), row=row)
-        outcomes.append(retrieve_target(scene, library, cfg, timings))
-    return outcomes, count_outcomes(outcomes)
-
-
-def count_outcomes(outcomes: list[Outcome]) -> RetrievalCounts:
-    """How many frames were retrieved (per class) and discarded (per reason)."""
-    lost = {reason: 0 for reason in UNRECOVERABLE_REASONS}
-    by_class: dict[str, int] = {c.name.lower(): 0 for c in RecoverabilityClass}
-    for o in outcomes:
-        if isinstance(o, Unrecoverable):
-            lost[o.reason] += 1
-        else:
-            by_class[o.recoverability.name.lower()] += 1
-    return RetrievalCounts(len(outcomes), len(outcomes) - sum(lost.values()), lost, by_class)

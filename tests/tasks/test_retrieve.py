@@ -9,7 +9,7 @@ import scenes
 from r2lpl.model import anchors, targets
 from r2lpl.sim import controller, maps, runner, types
 from r2lpl.sim import registry
-from r2lpl.tasks import retrieve
+from r2lpl.tasks import retrieve, retrieve_rollout
 
 C = retrieve.RecoverabilityClass
 R_AXLE = types.EGO.rear_axle_to_center_m
@@ -172,14 +172,14 @@ def test_a_frame_with_no_valid_anchor_is_discarded_and_counted(road) -> None:
     # a stopped car 1 m ahead of the ego's front at 10 m/s: every anchor (stop included) hits it
     state = log_state(scenes.straight_scenario("free"), 40)
     scen = scenes.straight_scenario("doomed", others=[dict(x=state[0] + FRONT + 1.0 + 2.25, y=0.0)])
-    scene = retrieve.restore_scene(scen, 40, state, road_map=road)
+    scene = retrieve_rollout.restore_scene(scen, 40, state, road_map=road)
     out = retrieve.retrieve_target(scene, fan_library(), retrieve.RetrievalConfig())
     assert isinstance(out, retrieve.Unrecoverable)
     assert out.reason == retrieve.NO_VALID_ANCHOR and out.num_preselected > 1
     assert out.detail == f"no anchor with Q > 0 among {out.num_preselected} preselected"
-    ok_scene = retrieve.restore_scene(scenes.straight_scenario("free"), 40, state, road_map=road)
+    ok_scene = retrieve_rollout.restore_scene(scenes.straight_scenario("free"), 40, state, road_map=road)
     ok = retrieve.retrieve_target(ok_scene, fan_library(), retrieve.RetrievalConfig())
-    counts = retrieve.count_outcomes([out, ok, out])
+    counts = retrieve_rollout.count_outcomes([out, ok, out])
     assert counts.mined == 3 and counts.retrieved == 1
     assert counts.unrecoverable == {retrieve.NO_VALID_ANCHOR: 2, retrieve.NO_EXPERT_FUTURE: 0}
     assert sum(counts.by_class.values()) == 1
@@ -194,7 +194,7 @@ def test_the_target_before_a_collision_brakes_or_swerves_and_is_feasible(road) -
     scen = scenes.straight_scenario("pre-crash", speed_mps=10.0,
                                     others=[dict(x=state[0] + FRONT + 25.0 + 2.25, y=0.0, speed=0.0)])
     lib = fan_library()
-    scene = retrieve.restore_scene(scen, step, state, road_map=road)
+    scene = retrieve_rollout.restore_scene(scen, step, state, road_map=road)
     cfg = retrieve.RetrievalConfig()
     map_frame = anchors.to_map_frame(lib.poses, state[:3])
     keep = retrieve.rule_scores(scene, map_frame[[KEEP_SPEED]], cfg)
@@ -227,12 +227,12 @@ def test_retrieval_with_the_perfect_controller_on_an_exact_log_is_near_and_follo
     result = runner.simulate(batch, registry.make_planner("log-replay"), runner.SimConfig(controller="perfect"))
     lib = near_log_library(scen)
     step = batch.start + 30
-    outcomes, counts = retrieve.retrieve_mined(result, np.array([0]), np.array([step]), lib)
+    outcomes, counts = retrieve_rollout.retrieve_mined(result, np.array([0]), np.array([step]), lib)
     out = outcomes[0]
     assert isinstance(out, retrieve.RetrievedTarget) and counts.retrieved == 1
     assert out.recoverability == C.NEAR and not out.near_gate_relaxed
     assert out.deviation.position_m < 1e-6 and out.deviation.speed_mps < 0.1
-    scene = retrieve.restore_scene(batch, step, result.ego_states[0, step])
+    scene = retrieve_rollout.restore_scene(batch, step, result.ego_states[0, step])
     expert, _ = scene.expert_at_anchor_times()
     log_future = anchors.to_ego_frame(expert, scene.expert_future[0])
     nearest = targets.nearest_anchors(log_future, lib, 1)[0]
@@ -245,7 +245,7 @@ def test_road_mode_takes_the_anchors_nearest_the_re_anchored_log_without_a_q_fil
     # log's own motion, "keep speed", re-anchored there
     scen = scenes.straight_scenario("log", speed_mps=10.0)
     rollout = log_state(scen, 40) + np.array([-6.0, 3.5, 0, 0, 0, 0, 0])
-    scene = retrieve.restore_scene(scen, 40, rollout, road_map=road)
+    scene = retrieve_rollout.restore_scene(scen, 40, rollout, road_map=road)
     out = retrieve.retrieve_target(scene, fan_library(), retrieve.RetrievalConfig(mode="road", road_num_nearest=4))
     assert isinstance(out, retrieve.RetrievedTarget)
     assert out.recoverability == C.FAR and np.isnan(out.best_q)
@@ -263,8 +263,8 @@ def test_bad_config_values_fail_with_one_line() -> None:
 def test_road_mode_without_a_logged_future_is_unrecoverable(road) -> None:
     scen = scenes.straight_scenario("end", num_steps=60)
     last = scen.num_steps - 1
-    scene = retrieve.restore_scene(scen, last, log_state(scen, last), road_map=road)
+    scene = retrieve_rollout.restore_scene(scen, last, log_state(scen, last), road_map=road)
     assert scene.expert_valid.tolist() == [True] + [False] * 40  # padded past the log's end
     out = retrieve.retrieve_target(scene, fan_library(), retrieve.RetrievalConfig(mode="road"))
     assert isinstance(out, retrieve.Unrecoverable) and out.reason == retrieve.NO_EXPERT_FUTURE
-    assert retrieve.count_outcomes([out]).unrecoverable[retrieve.NO_EXPERT_FUTURE] == 1
+    assert retrieve_rollout.count_outcomes([out]).unrecoverable[retrieve.NO_EXPERT_FUTURE] == 1

@@ -12,7 +12,7 @@ from r2lpl.model import samples
 from r2lpl.pipeline import config as config_lib
 from r2lpl.sim import format as fmt
 from r2lpl.storage import schemas
-from r2lpl.tasks import common, mine, mine_stage, retrieve, retrieve_stage, rollout, rollout_stage
+from r2lpl.tasks import common, mine, mine_stage, retrieve, retrieve_rollout, retrieve_stage, rollout, rollout_stage
 from r2lpl.tasks import scenarios_stage as scenarios_task
 
 
@@ -68,7 +68,7 @@ def test_retrieve_counts_unrecoverable_frames_and_writes_samples_of_the_kept_one
         np.testing.assert_array_equal(s.step, [r["step"] for r in kept])
         np.testing.assert_array_equal(s.teacher, [r["target_ids"][0] for r in kept])
         assert s.library_id and s.features.batch_size == s.size
-        counts = retrieve_stage.counts_from_targets(t)
+        counts = retrieve_rollout.counts_from_targets(t)
         assert counts.mined == t.num_rows and counts.retrieved == len(kept)
         assert sum(counts.unrecoverable.values()) == len(lost)
         total += t.num_rows

@@ -9,7 +9,7 @@ import torch
 import r2_fixtures as fx
 from r2lpl.model import features
 from r2lpl.sim import observe, runner
-from r2lpl.tasks import mine, retrieve_stage, rollout
+from r2lpl.tasks import mine, retrieve_rollout, rollout
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +94,7 @@ def test_observation_at_rebuilds_the_features_the_policy_saw(rolled) -> None:
     sset, rm, out, seen, model = rolled
     rb = out.batches[0]
     res = rb.result
-    (ctx,) = retrieve_stage.rebuild_batches(sset.scenarios, rm, out.steps, out.events)
+    (ctx,) = retrieve_rollout.rebuild_batches(sset.scenarios, rm, out.steps, out.events)
     np.testing.assert_array_equal(ctx.ego_states[ctx.known], res.ego_states[ctx.known])
     steps = sorted(seen)
     for t in (steps[0], steps[1], steps[len(steps) // 2]):
