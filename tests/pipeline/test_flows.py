@@ -181,3 +181,22 @@ def test_cli_flow_evaluate_and_a_bad_override(prefect_api, tiny_set_dir, tmp_pat
     assert pq.read_table(tmp_path / "s" / "cli/round=0/evaluate/metrics-tiny.NR.log-replay.parquet").num_rows == 6
     bad = CliRunner().invoke(cli.app, ["flow", "evaluate", "--store", str(tmp_path / "s"), "--set", "evaluate.shards=-1"])
     assert bad.exit_code == 2 and "evaluate.shards" in bad.output and "Traceback" not in bad.output
+
+
+def test_docs_config_md_is_what_the_config_types_say() -> None:
+    # the one description of every field is the config type's own: the docs are generated from it
+    # (`r2lpl config --markdown > docs/config.md`), so they cannot tell another story
+    docs = pathlib.Path(__file__).resolve().parents[2] / "docs" / "config.md"
+    assert docs.read_text() == config_lib.markdown()
+    assert "| `max_candidates` | int, >= 1 | `1024` |" in docs.read_text()
+
+
+def test_every_config_field_has_a_description_and_the_cli_lists_it() -> None:
+    for name, cls in config_lib.SECTIONS.items():
+        missing = [f for f, _, _, text in config_lib.fields_of(cls) if not text.strip()]
+        assert not missing, f"{name}: fields without a description: {missing}"
+    out = CliRunner().invoke(cli.app, ["config", "memory"])
+    assert out.exit_code == 0 and "capacity" in out.output and "4096" in out.output and "carry_over" in out.output
+    assert "LPLConfig" not in out.output  # one section asked, one shown
+    bad = CliRunner().invoke(cli.app, ["config", "nope"])
+    assert bad.exit_code == 2 and "choose one of" in bad.output
