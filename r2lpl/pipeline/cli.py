@@ -210,11 +210,11 @@ def render(
         _render_r2(out, scenarios, scenario_id, mined, row, anchors, rollout_strip)
         return
     if mcap is not None:
-        from r2lpl.storage import mcap_log
+        from r2lpl.storage import drive_log, mcap_log
 
         try:
             log = mcap_log.read_drive(mcap)
-        except mcap_log.DriveLogError as e:
+        except drive_log.DriveLogError as e:
             _fail(str(e))
         out.parent.mkdir(parents=True, exist_ok=True)
         render_lib.draw_drive(log, out)

@@ -18,7 +18,7 @@ from r2lpl.sim import controller as controller_lib
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import runner
 from r2lpl.sim import types
-from r2lpl.storage import mcap_log
+from r2lpl.storage import drive_log, mcap_log
 
 
 MAP_MARGIN_M = 40.0  # [m] the map kept around everything that moves in a drive
@@ -37,7 +37,7 @@ def _triangles(poly: shapely.Polygon, vertices: np.ndarray) -> np.ndarray:
 
 def map_layers(road_map: maps_lib.RoadMap, route_lanes: set[int],
                bounds: tuple[float, float, float, float] | None = None
-               ) -> tuple[mcap_log.MapLayers, np.ndarray]:
+               ) -> tuple[drive_log.MapLayers, np.ndarray]:
     """Lanes, the drivable surface and the map areas as plain arrays, cropped to ``bounds``
     (x0, y0, x1, y1) [m] when given: lanes that reach into it are kept whole, polygons are
     clipped. Returns the layers and the map lane index of each kept lane (L,)."""
@@ -68,7 +68,7 @@ def map_layers(road_map: maps_lib.RoadMap, route_lanes: set[int],
         return np.asarray(a, dtype=np.float64).reshape(-1, 2)
 
     lanes = [road_map.lanes[i] for i in keep]
-    layers = mcap_log.MapLayers(
+    layers = drive_log.MapLayers(
         lane_ids=[l.lane_id for l in lanes], centerlines=[xy(l.centerline) for l in lanes],
         left_boundaries=[xy(l.left_boundary) for l in lanes],
         right_boundaries=[xy(l.right_boundary) for l in lanes],
@@ -88,13 +88,13 @@ def _drive_bounds(*tracks: types.Trajectory, margin_m: float) -> tuple[float, fl
             float(xs.max() + margin_m), float(ys.max() + margin_m))
 
 
-def _boxes(tr: types.Trajectory, idx) -> mcap_log.Boxes:
-    return mcap_log.Boxes(**{f: np.ascontiguousarray(getattr(tr, f)[idx], dtype=bool if f == "valid" else np.float64)
+def _boxes(tr: types.Trajectory, idx) -> drive_log.Boxes:
+    return drive_log.Boxes(**{f: np.ascontiguousarray(getattr(tr, f)[idx], dtype=bool if f == "valid" else np.float64)
                              for f in ("x", "y", "heading", "length", "width", "valid")})
 
 
 def drive_logs(result: runner.SimulationResult, metadata: dict[str, str] | None = None,
-               map_margin_m: float | None = MAP_MARGIN_M, rows: Sequence[int] | None = None) -> list[mcap_log.DriveLog]:
+               map_margin_m: float | None = MAP_MARGIN_M, rows: Sequence[int] | None = None) -> list[drive_log.DriveLog]:
     """One DriveLog per scenario of the batch: its own steps (0 … num_steps-1) and objects,
     and its map cropped to ``map_margin_m`` around every valid ego, logged-ego and object position
     (None: the whole map). ``metadata`` (e.g. planner, controller) goes into each log."""
@@ -126,7 +126,7 @@ def drive_logs(result: runner.SimulationResult, metadata: dict[str, str] | None 
                          plan_valid=simulated & (t < batch.end[b] - 1))  # steps the planner was called
         meta = {"score": repr(float(result.metrics.score[b])), "source": scenario.source,
                 "split": scenario.split, **(metadata or {})}
-        out.append(mcap_log.DriveLog(
+        out.append(drive_log.DriveLog(
             scenario_id=scenario.scenario_id, scenario_type=scenario.scenario_type, map_id=scenario.map_id,
             dt_s=float(batch.dt), times_s=np.arange(scenario.num_steps, dtype=np.float64) * batch.dt,
             simulated=simulated, ego=_boxes(ego, slice(None)), ego_speed_mps=np.asarray(speed, np.float64),

@@ -16,7 +16,7 @@ import shapely  # noqa: E402
 from r2lpl.sim import geometry, maps as maps_lib, types  # noqa: E402
 
 if TYPE_CHECKING:  # only for annotations: sim does not import storage at run time
-    from r2lpl.storage import mcap_log
+    from r2lpl.storage import drive_log
 
 AREA_STYLE = {
     "drivable_area": ("#d9d9d9", 1), "intersection": ("#cfcfcf", 2), "carpark": ("#c9d6e3", 2),
@@ -131,9 +131,9 @@ def save_figure(fig, ax, title: str, out: str | os.PathLike, title_size: float =
     plt.close(fig)
 
 
-def draw_drive(log: "mcap_log.DriveLog", out_png: str | os.PathLike, step: int | None = None,
+def draw_drive(log: "drive_log.DriveLog", out_png: str | os.PathLike, step: int | None = None,
                title: str | None = None, radius_m: float = 60.0) -> None:
-    """Save a PNG of a recorded drive (storage.mcap_log.DriveLog, e.g. read back from MCAP) in
+    """Save a PNG of a recorded drive (storage.drive_log.DriveLog, e.g. read back from MCAP) in
     render_scenario's style: map, objects at ``step`` (default: the first simulated step), the
     logged and the driven ego path, the ego box at ``step`` and at the end, and the plan made
     at ``step`` when plans were recorded."""

@@ -8,6 +8,8 @@ Depends on nothing else of ours (stdlib, pyarrow, duckdb only).
 - ``catalog``: ``Catalog`` (``register_run``, ``register_artifact``, ``stage_started``,
   ``stage_finished``, ``find_artifacts``, ``query``, ``connect``), ``CatalogError``.
 - ``resume``: ``stage_key``, ``code_version``, ``cached``, ``check``.
+- ``drive_log`` (``DriveLog``, ``Boxes``, ``MapLayers``) and ``mcap_log`` (``write_drive``, ``read_drive``):
+  one drive as arrays and as an MCAP file (imported where used: they bring protobuf).
 """
 
 from r2lpl.storage import catalog, resume, schemas, store

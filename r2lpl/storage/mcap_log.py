@@ -1,6 +1,6 @@
 """One scenario's drive as an MCAP file: Foxglove scene topics plus the exact arrays.
 
-A file holds two views of one ``DriveLog``:
+A file holds two views of one ``drive_log.DriveLog``:
 
 - topics Foxglove's 3D panel draws top-down, every entity in frame ``map``
   (``foxglove.SceneUpdate`` unless said): ``/map`` (lanes and areas, once at t0),
@@ -26,7 +26,6 @@ Depends on numpy, pyarrow, mcap and protobuf only (no r2lpl module but `r2lpl.at
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 import os
@@ -48,6 +47,7 @@ from mcap import writer as mcap_writer
 from mcap_protobuf import schema as mcap_schema
 
 from r2lpl import atomic
+from r2lpl.storage import drive_log
 
 FORMAT = "r2lpl.drive"
 FORMAT_VERSION = 2
@@ -78,238 +78,6 @@ POLYGON_RGBA = {
     "stop_line": (0.698, 0.133, 0.133, 1.0),
 }
 LIGHT_RGBA = {1: (0.169, 0.541, 0.243, 1.0), 2: (0.961, 0.624, 0.0, 1.0), 3: (0.788, 0.165, 0.165, 1.0)}
-
-
-class DriveLogError(ValueError):
-    """A drive log file that cannot be read (truncated, corrupt, not ours) or a bad DriveLog."""
-
-
-@dataclasses.dataclass(frozen=True)
-class Boxes:
-    """Box tracks, shape (T,) (the ego) or (N, T) (objects) for every field.
-
-    x, y: box centre [m], heading [rad], length, width [m] (float64 or float32);
-    valid (bool): the object exists at that step.
-    """
-
-    x: np.ndarray
-    y: np.ndarray
-    heading: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
-    valid: np.ndarray
-
-    @property
-    def shape(self) -> tuple[int, ...]:
-        return self.x.shape
-
-
-@dataclasses.dataclass(frozen=True)
-class MapLayers:
-    """The map around a drive as plain polylines and polygons, map frame [m].
-
-    Lanes (L): centreline, left and right boundary (P, 2) each (a boundary may be (0, 2)),
-    ``is_connector`` and ``on_route`` (L,) bool. Polygons (K): ``polygon_kinds`` is
-    ``"drivable"`` (the union of lanes and drivable areas) or a map-area kind (crosswalk,
-    intersection, walkway, carpark, stop_line, drivable_area); ``polygon_exteriors`` (P, 2)
-    rings (closed: first point repeated last), holes (P, 2) with ``hole_polygon`` (M,) int64
-    naming their polygon, and ``polygon_triangles`` (Q, 3) int64: a triangulation of each
-    polygon (holes cut out) for viewers, indices into ``polygon_vertices(k)``.
-    """
-
-    lane_ids: list[str]
-    centerlines: list[np.ndarray]
-    left_boundaries: list[np.ndarray]
-    right_boundaries: list[np.ndarray]
-    is_connector: np.ndarray
-    on_route: np.ndarray
-    polygon_kinds: list[str]
-    polygon_exteriors: list[np.ndarray]
-    polygon_holes: list[np.ndarray]
-    hole_polygon: np.ndarray
-    polygon_triangles: list[np.ndarray]
-
-    def polygon_vertices(self, k: int) -> np.ndarray:
-        """(V, 2) polygon k's exterior ring then its holes' rings, as stored, concatenated."""
-        rings = [self.polygon_exteriors[k]] + [h for h, o in zip(self.polygon_holes, self.hole_polygon) if o == k]
-        return np.concatenate(rings, axis=0)
-
-    @classmethod
-    def empty(cls) -> "MapLayers":
-        return cls([], [], [], [], np.zeros(0, bool), np.zeros(0, bool), [], [], [],
-                   np.zeros(0, np.int64), [])
-
-
-@dataclasses.dataclass(frozen=True)
-class DriveLog:
-    """One scenario's drive (no batch axis). T steps, N objects (the ego excluded), H plan poses.
-
-    times_s (T,) [s] from the scenario's step 0; simulated (T,) bool: steps the simulator
-    drove (before them the ego is its log); ego Boxes (T,) as driven; ego_speed_mps (T,);
-    expert Boxes (T,) or None: the logged ego; agents Boxes (N, T) as simulated, with
-    agent_ids (N,) and agent_categories (N,) int8 (sim.types.ObjectCategory codes);
-    light_lanes (K,) int64 index into ``map`` lanes, light_states (K, T) int8
-    (sim.types.TrafficLight); plan_poses (T, H, 3) rear-axle x, y [m], heading [rad] in the
-    map frame, plan_times_s (H,) [s] after each step, plan_valid (T,) bool: steps with a plan
-    (all three None when plans were not recorded); metadata: free-form strings (planner, …).
-    """
-
-    scenario_id: str
-    scenario_type: str
-    map_id: str
-    dt_s: float
-    times_s: np.ndarray
-    simulated: np.ndarray
-    ego: Boxes
-    ego_speed_mps: np.ndarray
-    expert: Boxes | None
-    agents: Boxes
-    agent_ids: list[str]
-    agent_categories: np.ndarray
-    map: MapLayers
-    light_lanes: np.ndarray
-    light_states: np.ndarray
-    plan_poses: np.ndarray | None = None
-    plan_times_s: np.ndarray | None = None
-    plan_valid: np.ndarray | None = None
-    metadata: dict[str, str] = dataclasses.field(default_factory=dict)
-
-    @property
-    def num_steps(self) -> int:
-        return int(self.times_s.shape[0])
-
-    @property
-    def num_agents(self) -> int:
-        return int(self.agents.shape[0])
-
-    @property
-    def has_plans(self) -> bool:
-        return self.plan_poses is not None
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Every array of the log by a flat name (ragged lists as ``.points`` + ``.offsets``)."""
-        return _flatten(self)[1]
-
-    def validate(self) -> None:
-        """Raise DriveLogError naming the first field whose shape or dtype is inconsistent."""
-        _validate(self)
-
-
-# ---------------------------------------------------------------------------------------------
-# flat arrays <-> DriveLog
-
-_BOX_FIELDS = tuple(f.name for f in dataclasses.fields(Boxes))
-_RAGGED = ("centerlines", "left_boundaries", "right_boundaries", "polygon_exteriors",
-           "polygon_holes", "polygon_triangles")
-_RAGGED_TAIL = {"polygon_triangles": (3,)}  # the rest are (P, 2) points [m]
-_ALLOWED_DTYPES = {"<f8", "<f4", "|b1", "|i1", "<i8"}
-
-
-def _ragged(parts: list[np.ndarray], name: str, tail: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-    dtypes = {np.asarray(p).dtype for p in parts}
-    if len(dtypes) > 1:
-        raise DriveLogError(f"map.{name}: one dtype for every part, got {sorted(map(str, dtypes))}")
-    dtype = dtypes.pop() if dtypes else np.dtype(np.int64 if name == "polygon_triangles" else np.float64)
-    for i, p in enumerate(parts):
-        if p.ndim != 1 + len(tail) or p.shape[1:] != tail:
-            raise DriveLogError(f"map.{name}[{i}]: shape {p.shape}, expected (P, {', '.join(map(str, tail))})")
-    points = np.concatenate(parts, axis=0) if parts else np.zeros((0,) + tail, dtype)
-    offsets = np.cumsum([0] + [len(p) for p in parts]).astype(np.int64)
-    return points, offsets
-
-
-def _flatten(log: DriveLog) -> tuple[dict, dict[str, np.ndarray]]:
-    header = {
-        "scenario_id": log.scenario_id, "scenario_type": log.scenario_type, "map_id": log.map_id,
-        "dt_s": float(log.dt_s), "agent_ids": list(log.agent_ids), "lane_ids": list(log.map.lane_ids),
-        "polygon_kinds": list(log.map.polygon_kinds), "has_expert": log.expert is not None,
-        "has_plans": log.has_plans, "metadata": dict(log.metadata),
-    }
-    arrays: dict[str, np.ndarray] = {
-        "times_s": log.times_s, "simulated": log.simulated, "ego_speed_mps": log.ego_speed_mps,
-        "agent_categories": log.agent_categories, "light_lanes": log.light_lanes,
-        "light_states": log.light_states, "map.is_connector": log.map.is_connector,
-        "map.on_route": log.map.on_route, "map.hole_polygon": log.map.hole_polygon,
-    }
-    for group in ("ego", "expert", "agents"):
-        boxes = getattr(log, group)
-        if boxes is not None:
-            arrays.update({f"{group}.{f}": getattr(boxes, f) for f in _BOX_FIELDS})
-    for name in _RAGGED:
-        points, offsets = _ragged(list(getattr(log.map, name)), name, _RAGGED_TAIL.get(name, (2,)))
-        arrays[f"map.{name}.points"] = points
-        arrays[f"map.{name}.offsets"] = offsets
-    if log.has_plans:
-        arrays.update({"plan_poses": log.plan_poses, "plan_times_s": log.plan_times_s,
-                       "plan_valid": log.plan_valid})
-    return header, {k: np.asarray(v) for k, v in arrays.items()}
-
-
-def _unflatten(header: dict, arrays: dict[str, np.ndarray]) -> DriveLog:
-    def boxes(group: str) -> Boxes:
-        return Boxes(**{f: arrays[f"{group}.{f}"] for f in _BOX_FIELDS})
-
-    def ragged(name: str) -> list[np.ndarray]:
-        pts, off = arrays[f"map.{name}.points"], arrays[f"map.{name}.offsets"]
-        return [pts[off[i]:off[i + 1]] for i in range(len(off) - 1)]
-
-    layers = MapLayers(
-        lane_ids=list(header["lane_ids"]), centerlines=ragged("centerlines"),
-        left_boundaries=ragged("left_boundaries"), right_boundaries=ragged("right_boundaries"),
-        is_connector=arrays["map.is_connector"], on_route=arrays["map.on_route"],
-        polygon_kinds=list(header["polygon_kinds"]), polygon_exteriors=ragged("polygon_exteriors"),
-        polygon_holes=ragged("polygon_holes"), hole_polygon=arrays["map.hole_polygon"],
-        polygon_triangles=ragged("polygon_triangles"))
-    plans = header["has_plans"]
-    return DriveLog(
-        scenario_id=header["scenario_id"], scenario_type=header["scenario_type"],
-        map_id=header["map_id"], dt_s=float(header["dt_s"]), times_s=arrays["times_s"],
-        simulated=arrays["simulated"], ego=boxes("ego"), ego_speed_mps=arrays["ego_speed_mps"],
-        expert=boxes("expert") if header["has_expert"] else None, agents=boxes("agents"),
-        agent_ids=list(header["agent_ids"]), agent_categories=arrays["agent_categories"],
-        map=layers, light_lanes=arrays["light_lanes"], light_states=arrays["light_states"],
-        plan_poses=arrays["plan_poses"] if plans else None,
-        plan_times_s=arrays["plan_times_s"] if plans else None,
-        plan_valid=arrays["plan_valid"] if plans else None, metadata=dict(header["metadata"]))
-
-
-def _validate(log: DriveLog) -> None:
-    t = log.times_s.shape
-    if log.times_s.ndim != 1:
-        raise DriveLogError(f"times_s: shape {t}, expected (T,)")
-    n = len(log.agent_ids)
-    expect = {"simulated": t, "ego_speed_mps": t, "agent_categories": (n,),
-              "light_states": (len(log.light_lanes),) + t, "map.is_connector": (len(log.map.lane_ids),),
-              "map.on_route": (len(log.map.lane_ids),)}
-    for g, shape in (("ego", t), ("expert", t), ("agents", (n,) + t)):
-        expect.update({f"{g}.{f}": shape for f in _BOX_FIELDS})
-    if log.has_plans:
-        if log.plan_times_s is None or log.plan_valid is None or log.plan_poses.ndim != 3:
-            raise DriveLogError("plan_poses, plan_times_s and plan_valid: give all three or none")
-        expect.update({"plan_poses": t + (len(log.plan_times_s), 3), "plan_valid": t})
-    _, arrays = _flatten(log)
-    for name, a in arrays.items():
-        if a.dtype.str not in _ALLOWED_DTYPES:
-            raise DriveLogError(f"{name}: dtype {a.dtype} is not one of float64, float32, bool, int8, int64")
-        if name in expect and a.shape != expect[name]:
-            raise DriveLogError(f"{name}: shape {a.shape}, expected {expect[name]}")
-        is_flag = name.endswith("valid") or name in ("simulated", "map.is_connector", "map.on_route")
-        if is_flag != (a.dtype == bool):
-            raise DriveLogError(f"{name}: dtype {a.dtype}, expected {'bool' if is_flag else 'numbers'}")
-    if len(log.map.polygon_exteriors) != len(log.map.polygon_kinds) or \
-            len(log.map.polygon_triangles) != len(log.map.polygon_kinds):
-        raise DriveLogError("map: polygon_kinds, polygon_exteriors and polygon_triangles differ in length")
-    if len(log.map.hole_polygon) != len(log.map.polygon_holes):
-        raise DriveLogError("map: hole_polygon and polygon_holes differ in length")
-    for k, tri in enumerate(log.map.polygon_triangles):
-        if len(tri) and (tri.min() < 0 or tri.max() >= len(log.map.polygon_vertices(k))):
-            raise DriveLogError(f"map.polygon_triangles[{k}]: index outside the polygon's vertices")
-    for j, lane in enumerate(log.light_lanes):
-        if not 0 <= lane < len(log.map.lane_ids):
-            raise DriveLogError(f"light_lanes[{j}]: lane {lane} is not in the map's {len(log.map.lane_ids)} lanes")
-    if not (len(log.map.centerlines) == len(log.map.left_boundaries) == len(log.map.right_boundaries)
-            == len(log.map.lane_ids)):
-        raise DriveLogError("map: lane_ids, centerlines and boundaries differ in length")
 
 
 _ARROW_TYPES = {"<f8": pa.float64(), "<f4": pa.float32(), "|b1": pa.bool_(), "|i1": pa.int8(), "<i8": pa.int64()}
@@ -464,7 +232,7 @@ def _cube(x, y, heading, length, width, category: int) -> CubePrimitive_pb2.Cube
         color=_color(CATEGORY_RGBA.get(category, CATEGORY_RGBA[7])))
 
 
-def _map_update(log: DriveLog, ns: int) -> SceneUpdate_pb2.SceneUpdate:
+def _map_update(log: drive_log.DriveLog, ns: int) -> SceneUpdate_pb2.SceneUpdate:
     m = log.map
     entities = []
     for kind in sorted(set(m.polygon_kinds)):  # one entity per polygon kind, drawn under the lanes
@@ -500,7 +268,7 @@ def _map_update(log: DriveLog, ns: int) -> SceneUpdate_pb2.SceneUpdate:
     return SceneUpdate_pb2.SceneUpdate(entities=entities)
 
 
-def _paths_update(log: DriveLog, ns: int) -> SceneUpdate_pb2.SceneUpdate:
+def _paths_update(log: drive_log.DriveLog, ns: int) -> SceneUpdate_pb2.SceneUpdate:
     ents = []
     drive = log.simulated & log.ego.valid
     if drive.any():
@@ -513,7 +281,7 @@ def _paths_update(log: DriveLog, ns: int) -> SceneUpdate_pb2.SceneUpdate:
     return SceneUpdate_pb2.SceneUpdate(entities=ents)
 
 
-def _scene_messages(log: DriveLog):
+def _scene_messages(log: drive_log.DriveLog):
     """(topic, log_time_ns, message) in time order; per step: /tf, /ego, /agents, /plan, lights."""
     times = [_ns(t) for t in log.times_s]
     life = _ns(log.dt_s)  # per-step entities live one step unless renewed
@@ -557,10 +325,10 @@ def _scene_messages(log: DriveLog):
 # ---------------------------------------------------------------------------------------------
 # write / read
 
-def encode_drive(log: DriveLog) -> bytes:
+def encode_drive(log: drive_log.DriveLog) -> bytes:
     """The MCAP bytes of one drive log (what ``write_drive`` puts in the file)."""
-    _validate(log)
-    header, arrays = _flatten(log)
+    drive_log.validate(log)
+    header, arrays = drive_log.flatten(log)
     buf = io.BytesIO()
     w = mcap_writer.Writer(buf, chunk_size=_CHUNK_SIZE, compression=mcap_writer.CompressionType.ZSTD,
                            enable_crcs=True, enable_data_crcs=True)
@@ -583,27 +351,27 @@ def encode_drive(log: DriveLog) -> bytes:
     return buf.getvalue()
 
 
-def write_drive(path: str | os.PathLike, log: DriveLog) -> pathlib.Path:
+def write_drive(path: str | os.PathLike, log: drive_log.DriveLog) -> pathlib.Path:
     """Write ``log`` as MCAP at ``path`` atomically (`r2lpl.atomic`)."""
     return atomic.write_bytes(path, encode_drive(log))
 
 
-def read_drive(path: str | os.PathLike) -> DriveLog:
-    """Read a file written by ``write_drive`` back to its DriveLog (arrays byte for byte).
+def read_drive(path: str | os.PathLike) -> drive_log.DriveLog:
+    """Read a file written by ``write_drive`` back to its drive_log.DriveLog (arrays byte for byte).
 
     The whole file is checked (magic, every record, chunk and data CRCs, the arrays'
-    checksum); anything wrong raises one DriveLogError naming the file and the problem.
+    checksum); anything wrong raises one drive_log.DriveLogError naming the file and the problem.
     """
     path = pathlib.Path(path)
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise DriveLogError(f"{path}: cannot read ({e.strerror or e})") from None
+        raise drive_log.DriveLogError(f"{path}: cannot read ({e.strerror or e})") from None
     magic = mcap_writer.MCAP0_MAGIC
     if data[:len(magic)] != magic:
-        raise DriveLogError(f"{path}: not an MCAP file (bad magic); write it with r2lpl's write_drive")
+        raise drive_log.DriveLogError(f"{path}: not an MCAP file (bad magic); write it with r2lpl's write_drive")
     if len(data) < 2 * len(magic) or data[-len(magic):] != magic:
-        raise DriveLogError(f"{path}: truncated MCAP file (no footer: the write did not finish); "
+        raise drive_log.DriveLogError(f"{path}: truncated MCAP file (no footer: the write did not finish); "
                             "write it again")
     attachment, footer = None, None
     try:
@@ -613,28 +381,28 @@ def read_drive(path: str | os.PathLike) -> DriveLog:
             elif isinstance(record, mcap_records.Footer):
                 footer = record
     except Exception as e:  # the mcap reader raises many kinds on corrupt bytes
-        raise DriveLogError(f"{path}: corrupt MCAP file ({type(e).__name__}: {e}); write it again") from None
+        raise drive_log.DriveLogError(f"{path}: corrupt MCAP file ({type(e).__name__}: {e}); write it again") from None
     if footer is None:
-        raise DriveLogError(f"{path}: truncated MCAP file (no footer record); write it again")
+        raise drive_log.DriveLogError(f"{path}: truncated MCAP file (no footer record); write it again")
     # The stream reader checks chunk and data-section CRCs; the summary's CRC is checked here
     # (it covers the summary and the footer up to the CRC field, magic excluded).
     end = len(data) - len(magic) - 4
     if footer.summary_crc != 0 and footer.summary_start and \
             zlib.crc32(data[footer.summary_start:end]) != footer.summary_crc:
-        raise DriveLogError(f"{path}: corrupt MCAP file (summary CRC mismatch); write it again")
+        raise drive_log.DriveLogError(f"{path}: corrupt MCAP file (summary CRC mismatch); write it again")
     if attachment is None:
-        raise DriveLogError(f"{path}: MCAP file without the {ARRAYS_ATTACHMENT!r} attachment: "
+        raise drive_log.DriveLogError(f"{path}: MCAP file without the {ARRAYS_ATTACHMENT!r} attachment: "
                             "not a drive log written by r2lpl's write_drive")
     if bytes(attachment.data[:len(_V1_ARRAYS_MAGIC)]) == _V1_ARRAYS_MAGIC:
-        raise DriveLogError(f"{path}: drive log format version 1, which this r2lpl no longer reads "
+        raise drive_log.DriveLogError(f"{path}: drive log format version 1, which this r2lpl no longer reads "
                             f"(version {FORMAT_VERSION} keeps the arrays as Arrow IPC); export the drive "
                             "again (r2lpl evaluate ... --mcap-dir DIR)")
     try:
         header, arrays = _unpack_arrays(bytes(attachment.data))
         if header.get("format") != FORMAT:
             raise ValueError(f"format {header.get('format')!r}, expected {FORMAT!r}")
-        log = _unflatten(header, arrays)
-        _validate(log)
+        log = drive_log.unflatten(header, arrays)
+        drive_log.validate(log)
     except (ValueError, KeyError, TypeError, pa.ArrowException) as e:
-        raise DriveLogError(f"{path}: bad {ARRAYS_ATTACHMENT} attachment ({e}); write it again") from None
+        raise drive_log.DriveLogError(f"{path}: bad {ARRAYS_ATTACHMENT} attachment ({e}); write it again") from None
     return log

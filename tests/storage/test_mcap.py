@@ -18,25 +18,25 @@ from r2lpl.pipeline import cli
 from r2lpl.sim import evaluation, maps, mcap_export, runner, types
 from r2lpl.sim import registry
 from r2lpl.sim import format as fmt
-from r2lpl.storage import mcap_log
+from r2lpl.storage import drive_log, mcap_log
 
 from scenes import straight_map, straight_scenario, straight_set
 
 
-def _boxes(shape, rng, dtype=np.float64) -> mcap_log.Boxes:
-    return mcap_log.Boxes(
+def _boxes(shape, rng, dtype=np.float64) -> drive_log.Boxes:
+    return drive_log.Boxes(
         x=rng.normal(size=shape).astype(dtype), y=rng.normal(size=shape).astype(dtype),
         heading=rng.uniform(-3, 3, shape).astype(dtype), length=np.full(shape, 4.5, dtype),
         width=np.full(shape, 2.0, dtype), valid=rng.random(shape) > 0.2)
 
 
-def _log(t: int = 12, n: int = 3, h: int = 5, seed: int = 0) -> mcap_log.DriveLog:
+def _log(t: int = 12, n: int = 3, h: int = 5, seed: int = 0) -> drive_log.DriveLog:
     """A small hand-made drive: random values, one float32 field, a polygon with a hole."""
     rng = np.random.default_rng(seed)
     line = np.stack([np.linspace(0, 50, 11), np.zeros(11)], 1)
     square = np.array([[0, -5], [50, -5], [50, 5], [0, 5], [0, -5]], float)
     hole = np.array([[20, -1], [30, -1], [30, 1], [20, 1], [20, -1]], float)
-    layers = mcap_log.MapLayers(
+    layers = drive_log.MapLayers(
         lane_ids=["a", "b"], centerlines=[line, line + [0, 3.5]],
         left_boundaries=[line + [0, 1.75], np.zeros((0, 2))], right_boundaries=[line - [0, 1.75], line + [0, 1.75]],
         is_connector=np.array([False, True]), on_route=np.array([True, False]),
@@ -44,8 +44,8 @@ def _log(t: int = 12, n: int = 3, h: int = 5, seed: int = 0) -> mcap_log.DriveLo
         polygon_holes=[hole], hole_polygon=np.array([0]),
         polygon_triangles=[np.array([[0, 1, 2], [0, 2, 3]]), np.array([[0, 1, 2]])])
     ego = _boxes((t,), rng)
-    ego = mcap_log.Boxes(ego.x, ego.y, ego.heading, ego.length, ego.width, np.ones(t, bool))
-    return mcap_log.DriveLog(
+    ego = drive_log.Boxes(ego.x, ego.y, ego.heading, ego.length, ego.width, np.ones(t, bool))
+    return drive_log.DriveLog(
         scenario_id="drive-0", scenario_type="unknown", map_id="m", dt_s=0.1,
         times_s=np.arange(t) * 0.1, simulated=np.arange(t) >= 2, ego=ego,
         ego_speed_mps=rng.random(t).astype(np.float32), expert=_boxes((t,), rng), agents=_boxes((n, t), rng),
@@ -56,7 +56,7 @@ def _log(t: int = 12, n: int = 3, h: int = 5, seed: int = 0) -> mcap_log.DriveLo
         plan_valid=np.arange(t) >= 2, metadata={"planner": "test"})
 
 
-def _assert_same(a: mcap_log.DriveLog, b: mcap_log.DriveLog) -> None:
+def _assert_same(a: drive_log.DriveLog, b: drive_log.DriveLog) -> None:
     aa, bb = a.arrays(), b.arrays()
     assert aa.keys() == bb.keys()
     for k in aa:
@@ -143,7 +143,7 @@ def test_a_damaged_file_is_refused_with_one_line_naming_it(tmp_path, damage: str
     else:
         data = bytearray()
     path.write_bytes(bytes(data))
-    with pytest.raises(mcap_log.DriveLogError) as err:
+    with pytest.raises(drive_log.DriveLogError) as err:
         mcap_log.read_drive(path)
     msg = str(err.value)
     assert str(path) in msg and "\n" not in msg
@@ -156,7 +156,7 @@ def test_an_inconsistent_log_is_refused_before_writing(tmp_path) -> None:
 
     log = _log()
     bad = dataclasses.replace(log, ego_speed_mps=log.ego_speed_mps[:-1])
-    with pytest.raises(mcap_log.DriveLogError, match="ego_speed_mps"):
+    with pytest.raises(drive_log.DriveLogError, match="ego_speed_mps"):
         mcap_log.write_drive(tmp_path / "d.mcap", bad)
     assert not (tmp_path / "d.mcap").exists()
 
@@ -190,7 +190,7 @@ def test_the_arrays_attachment_opens_with_plain_pyarrow(tmp_path) -> None:
 def test_a_log_without_agents_lanes_or_steps_round_trips(tmp_path) -> None:
     import dataclasses
 
-    log = dataclasses.replace(_log(t=0, n=0, h=0), map=mcap_log.MapLayers.empty(), light_lanes=np.zeros(0, np.int64),
+    log = dataclasses.replace(_log(t=0, n=0, h=0), map=drive_log.MapLayers.empty(), light_lanes=np.zeros(0, np.int64),
                               light_states=np.zeros((0, 0), np.int8))
     _assert_same(log, mcap_log.read_drive(mcap_log.write_drive(tmp_path / "d.mcap", log)))
 
@@ -198,7 +198,7 @@ def test_a_log_without_agents_lanes_or_steps_round_trips(tmp_path) -> None:
 def test_a_version_1_log_is_refused_with_the_fix(tmp_path, monkeypatch) -> None:
     monkeypatch.setattr(mcap_log, "_pack_arrays", lambda header, arrays: b"R2LPLDRV" + bytes(8))
     path = mcap_log.write_drive(tmp_path / "old.mcap", _log())
-    with pytest.raises(mcap_log.DriveLogError) as err:
+    with pytest.raises(drive_log.DriveLogError) as err:
         mcap_log.read_drive(path)
     msg = str(err.value)
     assert str(path) in msg and "version 1" in msg and "export the drive again" in msg and "\n" not in msg
