@@ -139,3 +139,17 @@ def test_the_checks_see_an_upward_import_a_lazy_import_and_a_cycle(tmp_path) -> 
     assert upward_imports(graph) == ["r2lpl.sim.planners (sim) imports r2lpl.model.policy (model)"]
     assert cycles(graph) == [["r2lpl.model.policy", "r2lpl.sim.planners"],
                              ["r2lpl.tasks.a", "r2lpl.tasks.b", "r2lpl.tasks.c"]]
+
+
+def test_the_run_config_loads_without_prefect() -> None:
+    # the demo and the CLI resolve the config, then choose the Prefect server (PREFECT_API_URL)
+    # before Prefect is first imported: a config module that imported it would send the flow to
+    # a temporary server of Prefect's own
+    import subprocess
+    import sys
+
+    code = ("import sys; from r2lpl.pipeline import config; config.load_config(preset='demo'); "
+            "print('prefect' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
+                         env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    assert out.stdout.strip() == "False"

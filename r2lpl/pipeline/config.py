@@ -26,13 +26,13 @@ import yaml
 
 from r2lpl import configs
 from r2lpl.model import lpl as lpl_lib
-from r2lpl.tasks import evaluate_stage as evaluate_task
+from r2lpl.tasks import evaluate as evaluate_task
 from r2lpl.tasks import memory as memory_lib
 from r2lpl.tasks import mine as mine_lib
-from r2lpl.tasks import pretrain_stage as pretrain_task
+from r2lpl.tasks import pretrain as pretrain_task
 from r2lpl.tasks import retrieve as retrieve_lib
 from r2lpl.tasks import rollout as rollout_lib
-from r2lpl.tasks import scenarios_stage as scenarios_task
+from r2lpl.tasks import scenarios as scenarios_lib
 
 PRESETS = ("tiny", "cpu", "paper", "demo")
 DEFAULT_PRESET = "cpu"
@@ -86,7 +86,7 @@ class RoclConfig:
 
     rounds: Annotated[int, configs.field("R of the `loop` deployment (the paper: 5)", ge=1)] = 5
     variant: Annotated[Variant, configs.field("METHOD.md §7 variant: the section values of VARIANTS")] = "r2lpl"
-    splits: Annotated[list[scenarios_task.ScenariosConfig], configs.field(
+    splits: Annotated[list[scenarios_lib.ScenariosConfig], configs.field(
         "sets evaluated every round besides the rounds' own set")] = dataclasses.field(default_factory=list)
     expert_planner: Annotated[str, configs.field("the logged expert: the round curve's dashed line")] = "log-replay"
     evaluate_base: Annotated[bool, configs.field(
@@ -99,7 +99,7 @@ class RunConfig(pydantic.BaseModel):
     model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
 
     preset: Literal["tiny", "cpu", "paper", "demo"] = DEFAULT_PRESET
-    scenarios: scenarios_task.ScenariosConfig = scenarios_task.ScenariosConfig()
+    scenarios: scenarios_lib.ScenariosConfig = scenarios_lib.ScenariosConfig()
     evaluate: evaluate_task.EvaluateConfig = evaluate_task.EvaluateConfig()
     pretrain: pretrain_task.PretrainConfig = pretrain_task.PretrainConfig()
     lpl: lpl_lib.LPLConfig = lpl_lib.LPLConfig()

@@ -22,10 +22,9 @@ planner's (the expert, idm, ...) ``reference``.
 
 from __future__ import annotations
 
-import dataclasses
 import posixpath
 import re
-from typing import Annotated, Sequence
+from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -38,6 +37,7 @@ from r2lpl.sim import evaluation
 from r2lpl.sim import runner as sim_runner
 from r2lpl.storage import schemas
 from r2lpl.tasks import common
+from r2lpl.tasks import evaluate as evaluate_lib
 from r2lpl.tasks import scenarios_stage as scenarios_task
 
 STAGE = "evaluate"
@@ -46,22 +46,6 @@ SHARD_NAME = "rows"  # not a view's table name: shard files never show in the `m
 PROTOCOLS = {"log": "NR", "idm": "R"}  # agents mode -> the papers' protocol name
 CHECKPOINT_PREFIX = "checkpoint:"
 _SAFE = re.compile(r"^[A-Za-z0-9_-]+$")
-
-
-@configs.stage_config
-class EvaluateConfig:
-    """Closed-loop evaluation: every planner x agents mode, the set cut into shards."""
-
-    planners: Annotated[list[str], configs.field(
-        "planners evaluated besides the round's policy (log-replay, idm, pdm, ...)", min_length=1)
-    ] = dataclasses.field(default_factory=lambda: ["pdm", "idm"])
-    controller: Annotated[sim_runner.Controller, configs.field("the ego tracker")] = "lqr"
-    agents: Annotated[list[sim_runner.AgentMode], configs.field(
-        "log = non-reactive (NR), idm = reactive (R)", min_length=1)] = dataclasses.field(
-        default_factory=lambda: ["log", "idm"])
-    batch_size: Annotated[int, configs.field("scenarios simulated in lockstep", ge=1)] = 64
-    shards: Annotated[int, configs.field(
-        "units of parallel (and resumable) work per planner x agents", ge=1)] = 4
 
 
 class EvalCase(pydantic.BaseModel):
@@ -108,7 +92,7 @@ class EvaluationRef(pydantic.BaseModel):
     summary: dict
 
 
-def cases(cfg: EvaluateConfig) -> list[EvalCase]:
+def cases(cfg: evaluate_lib.EvaluateConfig) -> list[EvalCase]:
     """Every planner x agents mode of the section, in config order."""
     return [EvalCase(planner=p, controller=cfg.controller, agents=a, batch_size=cfg.batch_size)
             for p in cfg.planners for a in cfg.agents]
@@ -173,7 +157,7 @@ def scores_row(table: pa.Table, split: str, case: EvalCase) -> dict:
             "score": s["score"], **{f"mean_{k}": v for k, v in s["metrics"].items()}}
 
 
-def merge_metrics(root: str, run: str, round_: int, cfg: EvaluateConfig,
+def merge_metrics(root: str, run: str, round_: int, cfg: evaluate_lib.EvaluateConfig,
                   scen: scenarios_task.ScenarioSetRef, shards: Sequence[ShardMetrics],
                   stage: str = STAGE) -> EvaluationRef:
     """Resume-or-write the round's metrics tables and scores rows from every shard (under the
@@ -291,7 +275,7 @@ def evaluate_shard_task(root: str, run: str, round_: int, scen: scenarios_task.S
 
 
 @task(name="merge-metrics", cache_policy=NO_CACHE)
-def merge_metrics_task(root: str, run: str, round_: int, cfg: EvaluateConfig,
+def merge_metrics_task(root: str, run: str, round_: int, cfg: evaluate_lib.EvaluateConfig,
                        scen: scenarios_task.ScenarioSetRef, shards: list[ShardMetrics],
                        stage: str = STAGE) -> EvaluationRef:
     """The round's metrics table and scores rows."""

@@ -18,47 +18,18 @@ import dataclasses
 import os
 import pathlib
 import shutil
-from typing import Annotated, Any, Optional
+from typing import Any
 
 import pydantic
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from r2lpl import configs
-from r2lpl.model import anchors as anchors_lib
-from r2lpl.model import targets as targets_lib
 from r2lpl.tasks import common
+from r2lpl.tasks import pretrain as pretrain_lib
 from r2lpl.tasks import scenarios_stage as scenarios_task
 
 ROUND = 0  # pi_0 is the input of round 1
-
-
-@configs.stage_config
-class PretrainConfig:
-    """Imitation pretraining of the anchor planner on expert samples (model.train.pretrain)."""
-
-    preset: Annotated[anchors_lib.Preset, configs.field(
-        "planner size and anchor count K (model.planner.PlannerConfig.preset, model.anchors.PRESET_K)")] = "cpu"
-    scenarios: Annotated[scenarios_task.ScenariosConfig, configs.field("the pretraining scenario set")
-                         ] = scenarios_task.ScenariosConfig(split="synth-train", num=4)
-    val_fraction: Annotated[float, configs.field("scenarios held out for the validation loss", ge=0.0, lt=1.0)
-                            ] = 0.1
-    stride_steps: Annotated[int, configs.field("expert samples every this many steps", ge=1)] = 5
-    epochs: Annotated[Optional[int], configs.field(
-        "passes over the samples; None: the planner preset's schedule (model.train.PRESET_OVERRIDES)", ge=1)] = None
-    batch_size: Annotated[int, configs.field("samples per optimiser step", ge=1)] = 64
-    learning_rate: Annotated[Optional[float], configs.field("peak learning rate; None: the preset's", gt=0.0)
-                             ] = None
-    # the default and the measurement behind it: model.targets.PRETRAIN_STRATEGY
-    target_strategy: Annotated[targets_lib.Strategy, configs.field(
-        "expert-state targets (METHOD.md §3, model.targets.TargetConfig.strategy)")] = targets_lib.PRETRAIN_STRATEGY
-    seed: Annotated[int, configs.field("seed of the library, initialisation and batches", ge=0)] = 0
-    train: Annotated[dict[str, Any], configs.field("further model.train.TrainConfig fields, passed through")
-                     ] = dataclasses.field(default_factory=dict)
-    # the variants of one experiment share one base
-    base_checkpoint: Annotated[Optional[str], configs.field(
-        "a trained checkpoint to start from instead of pretraining (its anchor library becomes the run's; "
-        "expert samples for the expert mix are still made from `scenarios`)")] = None
 
 
 class PretrainRef(pydantic.BaseModel):
@@ -70,12 +41,12 @@ class PretrainRef(pydantic.BaseModel):
     checkpoint: common.ArtifactRef
 
 
-def _section(cfg: PretrainConfig, *fields: str) -> dict:
+def _section(cfg: pretrain_lib.PretrainConfig, *fields: str) -> dict:
     return {k: v for k, v in configs.key_section(cfg).items() if k in fields}
 
 
 def make_anchors(root: str, run: str, scen: scenarios_task.ScenarioSetRef,
-                 cfg: PretrainConfig) -> common.ArtifactRef:
+                 cfg: pretrain_lib.PretrainConfig) -> common.ArtifactRef:
     from r2lpl.model import anchors, train
 
     st, cat = common.open_store(root)
@@ -97,7 +68,7 @@ def make_anchors(root: str, run: str, scen: scenarios_task.ScenarioSetRef,
     return res.files[0]
 
 
-def base_model(cfg: PretrainConfig):
+def base_model(cfg: pretrain_lib.PretrainConfig):
     """(model, library, meta) of ``base_checkpoint``, refused (one line naming the field and
     the file) when it is missing, unreadable or made with another preset."""
     from r2lpl.model import checkpoint, planner
@@ -115,7 +86,7 @@ def base_model(cfg: PretrainConfig):
     return model, lib, meta
 
 
-def base_inputs(cfg: PretrainConfig) -> list[str]:
+def base_inputs(cfg: pretrain_lib.PretrainConfig) -> list[str]:
     """The base checkpoint's sha256 as a stage input (so a changed file is not reused)."""
     from r2lpl.storage import store
 
@@ -142,7 +113,7 @@ def holdout_every(val_fraction: float) -> int:
     return max(2, int(round(1.0 / val_fraction))) if val_fraction > 0 else 10**9
 
 
-def expert_samples_of(scenario_set, library, cfg: PretrainConfig, perturbed: bool = False):
+def expert_samples_of(scenario_set, library, cfg: pretrain_lib.PretrainConfig, perturbed: bool = False):
     """Expert-state samples of a ScenarioSet with the section's stride and target strategy and the
     preset's features (what both the pretraining samples and expert-log SFT's are made with);
     ``perturbed``: with the preset's perturbed copies (model.train.PRESET_PERTURB), as the
@@ -158,7 +129,7 @@ def expert_samples_of(scenario_set, library, cfg: PretrainConfig, perturbed: boo
 
 
 def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, anchors_ref: common.ArtifactRef,
-                 cfg: PretrainConfig) -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
+                 cfg: pretrain_lib.PretrainConfig) -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
     from r2lpl.model import anchors, train
 
     st, cat = common.open_store(root)
@@ -185,7 +156,7 @@ def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, ancho
 
 
 def make_set_samples(root: str, run: str, round_: int, scen: scenarios_task.ScenarioSetRef,
-                     anchors_ref: common.ArtifactRef, cfg: PretrainConfig) -> common.ArtifactRef:
+                     anchors_ref: common.ArtifactRef, cfg: pretrain_lib.PretrainConfig) -> common.ArtifactRef:
     """Expert-state samples of a whole scenario set (no hold-out), made as pretraining makes them:
     ``round=<r>/expert-samples/samples-<set>.npz``. Expert-log SFT (METHOD.md §7) fine-tunes on
     the benchmark scenarios' expert states: the rounds' own set."""
@@ -207,7 +178,7 @@ def make_set_samples(root: str, run: str, round_: int, scen: scenarios_task.Scen
     return res.files[0]
 
 
-def train_config(cfg: PretrainConfig) -> Any:
+def train_config(cfg: pretrain_lib.PretrainConfig) -> Any:
     """model.train.TrainConfig from the section: the planner preset's schedule
     (`train.preset_train_config`, as `r2lpl pretrain --preset`), the section's named fields where
     given, then ``train:`` passed through (an unknown field there is refused by TrainConfig)."""
@@ -218,7 +189,7 @@ def train_config(cfg: PretrainConfig) -> Any:
 
 
 def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_train: common.ArtifactRef,
-                  samples_val: common.ArtifactRef | None, cfg: PretrainConfig) -> common.ArtifactRef:
+                  samples_val: common.ArtifactRef | None, cfg: pretrain_lib.PretrainConfig) -> common.ArtifactRef:
     from r2lpl.model import anchors, samples, train
 
     st, cat = common.open_store(root)
@@ -268,27 +239,27 @@ def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_
 
 @task(name="anchors", cache_policy=NO_CACHE)
 def anchors_task(root: str, run: str, scen: scenarios_task.ScenarioSetRef,
-                 cfg: PretrainConfig) -> common.ArtifactRef:
+                 cfg: pretrain_lib.PretrainConfig) -> common.ArtifactRef:
     """K-means anchor library of the training set."""
     return make_anchors(root, run, scen, cfg)
 
 
 @task(name="expert-samples", cache_policy=NO_CACHE)
 def samples_task(root: str, run: str, scen: scenarios_task.ScenarioSetRef, anchors_ref: common.ArtifactRef,
-                 cfg: PretrainConfig) -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
+                 cfg: pretrain_lib.PretrainConfig) -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
     """Expert-state samples (train, val)."""
     return make_samples(root, run, scen, anchors_ref, cfg)
 
 
 @task(name="set-expert-samples", cache_policy=NO_CACHE)
 def set_samples_task(root: str, run: str, round_: int, scen: scenarios_task.ScenarioSetRef,
-                     anchors_ref: common.ArtifactRef, cfg: PretrainConfig) -> common.ArtifactRef:
+                     anchors_ref: common.ArtifactRef, cfg: pretrain_lib.PretrainConfig) -> common.ArtifactRef:
     """Expert-state samples of the rounds' own scenario set (expert-log SFT)."""
     return make_set_samples(root, run, round_, scen, anchors_ref, cfg)
 
 
 @task(name="pretrain", cache_policy=NO_CACHE)
 def train_task(root: str, run: str, anchors_ref: common.ArtifactRef, samples_train: common.ArtifactRef,
-               samples_val: common.ArtifactRef | None, cfg: PretrainConfig) -> common.ArtifactRef:
+               samples_val: common.ArtifactRef | None, cfg: pretrain_lib.PretrainConfig) -> common.ArtifactRef:
     """Imitation pretraining → the base checkpoint."""
     return train_planner(root, run, anchors_ref, samples_train, samples_val, cfg)

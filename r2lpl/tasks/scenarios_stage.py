@@ -7,12 +7,9 @@ store must be a shared path) and key on `ScenarioSetRef.sha256`.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import os
-import pathlib
 import posixpath
-from typing import Annotated, ClassVar, Optional
 
 import pydantic
 from prefect import task
@@ -23,37 +20,10 @@ from r2lpl.sim import format as fmt
 from r2lpl.sim import types
 from r2lpl.sim.synthetic import splits
 from r2lpl.tasks import common
+from r2lpl.tasks import scenarios as scenarios_lib
 
 STAGE = "scenarios"
 SCENARIOS_ROUND = 0  # sets belong to the run, not to a round
-
-
-@configs.stage_config
-class ScenariosConfig:
-    """Which scenario set: a synthetic split (generated, seeded), or a FORMAT.md folder."""
-
-    split: Annotated[splits.Split, configs.field("the synthetic split to generate")] = "synth-random"
-    num: Annotated[Optional[int], configs.field("scenarios per type; None: the split's", ge=1)] = 1
-    seed: Annotated[int, configs.field("split seed: same seed, byte-identical files", ge=0)] = 0
-    scenario_types: Annotated[Optional[list[str]], configs.field(
-        "a subset of the 14 scenario types (small sets); None: all")] = None
-    catalog_seeds: Annotated[list[int], configs.field("the \"cities\" the maps come from")] = dataclasses.field(
-        default_factory=lambda: list(splits.CATALOG_SEEDS))
-    path: Annotated[Optional[str], configs.field("an existing scenario set folder instead of generating")] = None
-    workers: Annotated[int, configs.field("worker processes generating the set", ge=1)] = 1
-    not_keyed: ClassVar[tuple[str, ...]] = ("workers",)
-
-    def __post_init__(self) -> None:
-        unknown = sorted(set(self.scenario_types or ()) - set(types.SCENARIO_TYPES))
-        if unknown:
-            raise ValueError(f"unknown scenario types {unknown}")
-
-    @property
-    def set_name(self) -> str:
-        """Folder name of the set in the store: the split (and seed), or the source folder's name."""
-        if self.path:
-            return pathlib.Path(self.path).name or "scenarios"
-        return self.split if not self.seed else f"{self.split}-s{self.seed}"
 
 
 class ScenarioSetRef(pydantic.BaseModel):
@@ -71,7 +41,7 @@ class ScenarioSetRef(pydantic.BaseModel):
         return common.digest(f"{posixpath.basename(f.rel_path)}:{f.sha256}" for f in self.files)
 
 
-def build_set(cfg: ScenariosConfig) -> types.ScenarioSet:
+def build_set(cfg: scenarios_lib.ScenariosConfig) -> types.ScenarioSet:
     """The set the section asks for: a folder read (and validated), or a synthetic split."""
     if cfg.path:
         return fmt.read_scenario_set(cfg.path)[0]
@@ -80,7 +50,7 @@ def build_set(cfg: ScenariosConfig) -> types.ScenarioSet:
                                  catalog_seeds=tuple(cfg.catalog_seeds))
 
 
-def _source_hashes(cfg: ScenariosConfig) -> list[str]:
+def _source_hashes(cfg: scenarios_lib.ScenariosConfig) -> list[str]:
     """A copied-in folder is an input: its files' hashes go into the key."""
     if not cfg.path:
         return []
@@ -95,7 +65,7 @@ def _source_hashes(cfg: ScenariosConfig) -> list[str]:
     return out
 
 
-def make_scenarios(root: str, run: str, cfg: ScenariosConfig) -> ScenarioSetRef:
+def make_scenarios(root: str, run: str, cfg: scenarios_lib.ScenariosConfig) -> ScenarioSetRef:
     """Resume-or-build the set, write it into the store and register every file."""
     st, cat = common.open_store(root)
     # the stage folder of the store layout, then one folder per set (FORMAT.md files inside)
@@ -157,7 +127,7 @@ def scenario_index(root: str, ref: ScenarioSetRef) -> list[tuple[str, str]]:
 
 
 @task(name="scenarios", cache_policy=NO_CACHE, task_run_name="scenarios-{cfg.split}")
-def scenarios_task(root: str, run: str, cfg: ScenariosConfig) -> ScenarioSetRef:
+def scenarios_task(root: str, run: str, cfg: scenarios_lib.ScenariosConfig) -> ScenarioSetRef:
     """Make (or find) the run's scenario set."""
     return make_scenarios(root, run, cfg)
 

@@ -13,7 +13,7 @@ from r2lpl.pipeline import config as config_lib
 from r2lpl.sim import format as fmt
 from r2lpl.storage import schemas
 from r2lpl.tasks import common, mine, mine_stage, retrieve, retrieve_rollout, retrieve_stage, rollout, rollout_stage
-from r2lpl.tasks import scenarios_stage as scenarios_task
+from r2lpl.tasks import scenarios, scenarios_stage as scenarios_task
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +22,7 @@ def stages(tmp_path_factory):
     root = str(common.resolve_store(tmp / "store"))
     st, _ = common.open_store(root)
     fmt.write_scenario_set(fx.blocked_set(3), tmp / "set")
-    scen = scenarios_task.make_scenarios(root, "t", scenarios_task.ScenariosConfig(path=str(tmp / "set")))
+    scen = scenarios_task.make_scenarios(root, "t", scenarios.ScenariosConfig(path=str(tmp / "set")))
     path, model, lib = fx.tiny_checkpoint(tmp / "tiny.pt")
     shutil.copy(path, st.abspath("tiny.pt"))
     ck = common.ArtifactRef.of(common.file_of(st, "tiny.pt"))
