@@ -6,8 +6,9 @@
 
 with D_r the round's new (retrieved) samples, M_r the replay memory (each sample with its
 stored response u_x), D_E^r a deterministic subsample of expert-state samples (the expert
-mix), L_AS the anchor-score loss (METHOD.md §3, `losses.anchor_score_loss`) and L_DER the
-dark-experience replay term (`losses.der_loss`). Per optimiser step: a shuffled batch of the
+mix), L_AS the anchor-score loss (METHOD.md §3, `losses.anchor_score_loss`; ours by default:
+positives within ``positive_margin`` of y*, a soft teacher over them with label smoothing) and
+L_DER the dark-experience replay term (`losses.der_loss`; u_x the policy's stored logits). Per optimiser step: a shuffled batch of the
 epoch's stream D_r ∪ D_E^r (batch 24) and a memory batch of the same size drawn from M_r
 (cycling through a shuffled order, so every memory sample is replayed about equally often);
 one forward over both; AdamW, cosine decay 8e-5 → 1e-5 (code).
@@ -26,7 +27,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Annotated, Callable, Optional
+import typing
+from typing import Annotated, Callable, Literal, Optional
 
 import numpy as np
 import torch
@@ -37,6 +39,8 @@ from r2lpl.model import samples as samples_lib
 from r2lpl.model import schedule
 
 SOURCES = ("new", "memory", "expert")  # sample_losses.source values: D_r, M_r, D_E^r
+DerTarget = Literal["logits", "scores"]  # u_x: the policy's stored logits (DER) | the retrieved scores (code)
+DER_TARGETS = typing.get_args(DerTarget)
 
 
 @configs.stage_config
@@ -66,6 +70,19 @@ class LPLConfig:
         "... of which at least this many (<= C/2) are random anchors (ours, losses.candidate_subset)", ge=0)] = 128
     eps: Annotated[float, configs.field("softmax temperature of q^θ in L_AS", gt=0.0)] = 1.0
     lambda_kl: Annotated[float, configs.field("λ_KL in L_AS (paper)", ge=0.0)] = 0.1
+    # deviations from METHOD.md §3/§6 (ours; README "rules of the rounds")
+    positive_margin: Annotated[Optional[float], configs.field(
+        "[score units] positives of L_AS: y >= y* - margin; None: every y > 0 (METHOD.md)", ge=0.0)] = 0.05
+    teacher_target: Annotated[losses.TeacherTarget, configs.field(
+        "L_AS's first term: soft CE over the positives | argmax -log q^θ_{i*} (METHOD.md)")] = "soft"
+    label_smoothing: Annotated[float, configs.field(
+        "share of the soft target spread evenly over the positives (code: 0.1-0.2)", ge=0.0, lt=1.0)] = 0.1
+    der_target: Annotated[DerTarget, configs.field(
+        "u_x of L_DER: the policy's own logits at memory entry (DER) | the retrieved scores (code)")] = "logits"
+    holdout_fraction: Annotated[float, configs.field(
+        "share of the round's scenarios kept out of D_r (held-out top-1); 0: none", ge=0.0, lt=1.0)] = 0.1
+    diagnostics_samples: Annotated[int, configs.field(
+        "samples per set the round diagnostics evaluate (model.diagnostics)", ge=1)] = 256
     # variants (METHOD.md §7)
     use_memory: Annotated[bool, configs.field("both M_r terms (replay L_AS and DER); off: no memory")] = True
     use_der: Annotated[bool, configs.field("the λ_DER term; off: replay without DER")] = True
@@ -125,7 +142,8 @@ VARIANTS: dict[str, dict] = {
 @dataclasses.dataclass(frozen=True)
 class StoredResponse:
     """u_x of each memory sample (METHOD.md §6): (S, W) anchor ids (-1 padded) and the response
-    values at them (code: the retrieved scores over the <= 256 stored anchors)."""
+    values at them: the policy's logits when the sample entered the memory (``der_target``
+    "logits", `policy_response`), or the retrieved scores over the <= 256 stored anchors (code)."""
 
     anchor_ids: np.ndarray
     values: np.ndarray
@@ -347,7 +365,8 @@ def round_terms(model, rows: _Rows, main: np.ndarray, mem: np.ndarray, n: int, e
     feats = rows.feats.take(idx)
     logits = model(feats, cand)  # (B, C)
     loss_as, teacher = losses.anchor_score_loss(logits, y, torch.ones_like(cand, dtype=torch.bool),
-                                                cfg.eps, cfg.lambda_kl)
+                                                cfg.eps, cfg.lambda_kl, cfg.positive_margin,
+                                                cfg.teacher_target, cfg.label_smoothing)
     valid = teacher >= 0
     b = len(main)
     is_new = torch.from_numpy(main < n)

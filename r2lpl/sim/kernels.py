@@ -9,7 +9,8 @@ No fast-math: numba does not fuse multiply-adds or reorder without it.
 
 - `newton_point`: projection of one point on a resampled path (`paths.BatchedPaths.project`);
 - `corridor_leaders`: the leader-on-corridor search of `paths.corridor_leaders`, steps 1-4;
-- `lane_hits`, `best_hits`: point-in-lane queries of `maps.MetricLaneGrid.hits` and `LaneHits.best`.
+- `lane_hits`, `best_hits`: point-in-lane queries of `maps.MetricLaneGrid.hits` and `LaneHits.best`;
+- `unsafe_following_m`: the lead search of `scorer.following_penalty`.
 """
 
 from __future__ import annotations
@@ -194,10 +195,11 @@ def lane_hits(local, cell32, grid_x, grid_y, cell_table, cell_count, table, seg_
 
 
 @numba.njit(**_JIT)
-def best_hits(lane, s, lateral, lane_heading, heading, use_heading, out_lane, out_s, out_heading):
+def best_hits(lane, s, lateral, lane_heading, heading, use_heading, out_lane, out_s, out_heading, out_lateral):
     """`maps.LaneHits.best` per point: the hit with the smallest |lateral| + 10 |heading
     difference| (float32, the difference wrapped to [-pi, pi]); the first on a tie; only points in
-    several lanes are ranked. Writes lane (NO_LANE = -1 none), s and lane heading (NaN none)."""
+    several lanes are ranked. Writes lane (NO_LANE = -1 none), s, lane heading and lateral offset
+    (NaN none)."""
     two_pi = np.float32(2.0 * np.pi)
     ten = np.float32(10.0)
     for j in range(lane.shape[0]):
@@ -221,6 +223,287 @@ def best_hits(lane, s, lateral, lane_heading, heading, use_heading, out_lane, ou
                     best, k = cost, q
         out_lane[j] = lane[j, k]
         if lane[j, k] < 0:
-            out_s[j], out_heading[j] = np.nan, np.nan
+            out_s[j], out_heading[j], out_lateral[j] = np.nan, np.nan, np.nan
         else:
             out_s[j], out_heading[j] = np.float64(s[j, k]), np.float64(lane_heading[j, k])
+            out_lateral[j] = np.float64(lateral[j, k])
+
+
+@numba.njit(**_JIT)
+def distance_to_features(feature, scale):
+    """Euclidean distance from every cell of a 2-D grid to the nearest True cell of ``feature``
+    (nx, ny), in cells times ``scale`` (float64). The squared distance is exact in int64
+    (Felzenszwalb & Huttenlocher's two passes: down each column, then the lower envelope of
+    parabolas along each row, intersections compared as integer fractions; both passes walk
+    memory in order), so the result is ``scipy.ndimage.distance_transform_edt(~feature) * scale``
+    to the last bit: both are exact, and the sum of two squared integers is exact in float64
+    (`maps.RoadMap._build_sdf`). Needs at least one True cell."""
+    nx, ny = feature.shape
+    none = np.int64(1) << np.int64(62)  # no feature in the column
+    g = np.empty((nx, ny), np.int64)  # squared distance down the column
+    last = np.full(ny, -1, np.int64)
+    for i in range(nx):
+        for j in range(ny):
+            if feature[i, j]:
+                last[j] = i
+                g[i, j] = 0
+            elif last[j] >= 0:
+                g[i, j] = (i - last[j]) * (i - last[j])
+            else:
+                g[i, j] = none
+    last[:] = -1
+    for i in range(nx - 1, -1, -1):
+        for j in range(ny):
+            if feature[i, j]:
+                last[j] = i
+            elif last[j] >= 0 and (last[j] - i) * (last[j] - i) < g[i, j]:
+                g[i, j] = (last[j] - i) * (last[j] - i)
+    out = np.empty((nx, ny), np.float64)
+    v = np.empty(ny, np.int64)  # columns of the parabolas of the envelope
+    zn = np.empty(ny, np.int64)  # z[k] = zn[k] / zd[k]: where parabola k starts to be lowest
+    zd = np.empty(ny, np.int64)
+    for i in range(nx):
+        k = -1
+        for q in range(ny):
+            if g[i, q] == none:
+                continue
+            fq = g[i, q] + q * q
+            num, den = np.int64(0), np.int64(1)
+            while k >= 0:
+                num = fq - (g[i, v[k]] + v[k] * v[k])
+                den = 2 * (q - v[k])
+                if k > 0 and num * zd[k] <= zn[k] * den:  # s <= z[k]: parabola k is never lowest
+                    k -= 1
+                else:
+                    break
+            k += 1
+            v[k], zn[k], zd[k] = q, num, den
+        top, k = k, 0
+        for p in range(ny):
+            while k < top and zn[k + 1] < p * zd[k + 1]:
+                k += 1
+            out[i, p] = np.sqrt(np.float64((p - v[k]) * (p - v[k]) + g[i, v[k]])) * scale
+    return out
+
+
+@numba.njit(**_JIT)
+def _point_to_segment(px, py, ax, ay, bx, by):
+    """GEOS's `Distance::pointToSegment` [m], operation for operation (so shapely's distances to
+    the last bit)."""
+    if ax == bx and ay == by:
+        return np.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay))
+    len2 = (bx - ax) * (bx - ax) + (by - ay) * (by - ay)
+    r = ((px - ax) * (bx - ax) + (py - ay) * (by - ay)) / len2
+    if r <= 0.0:
+        return np.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay))
+    if r >= 1.0:
+        return np.sqrt((px - bx) * (px - bx) + (py - by) * (py - by))
+    s = ((ay - py) * (bx - ax) - (ax - px) * (by - ay)) / len2
+    return abs(s) * np.sqrt(len2)
+
+
+@numba.njit(**_JIT)
+def nearest_segment_distance(px, py, seg, lo_x, lo_y, cell_m, grid_x, grid_y, cell_start, cell_segs):
+    """Distance [m] of each point (px, py) to the nearest segment seg (S, 4) = (ax, ay, bx, by):
+    `shapely.STRtree(segments).query_nearest(points, return_distance=True)`'s distances to the
+    last bit (the same GEOS arithmetic; the minimum does not depend on which tie wins). Segments
+    are listed per grid cell (CSR: cell_start (grid_x * grid_y + 1), cell_segs) of every cell their
+    bounding box touches; rings of cells around the point are searched until no unvisited cell can
+    hold a nearer segment."""
+    out = np.empty(px.shape[0], np.float64)
+    for j in range(px.shape[0]):
+        cx = min(max(np.int64(np.floor((px[j] - lo_x) / cell_m)), 0), grid_x - 1)
+        cy = min(max(np.int64(np.floor((py[j] - lo_y) / cell_m)), 0), grid_y - 1)
+        best = np.inf
+        ring = 0
+        while True:
+            for ix in range(cx - ring, cx + ring + 1):
+                if ix < 0 or ix >= grid_x:
+                    continue
+                step = 1 if (ix == cx - ring or ix == cx + ring) else 2 * ring
+                iy = cy - ring
+                while iy <= cy + ring:
+                    if iy >= 0 and iy < grid_y:
+                        cid = ix * grid_y + iy
+                        for q in range(cell_start[cid], cell_start[cid + 1]):
+                            g = cell_segs[q]
+                            d = _point_to_segment(px[j], py[j], seg[g, 0], seg[g, 1], seg[g, 2], seg[g, 3])
+                            if d < best:
+                                best = d
+                    iy += max(step, 1)
+            # every cell outside rings 0..ring lies at least ring cells from the point (the grid
+            # clamps points beyond it to its border cells, which only makes them farther)
+            if best <= ring * cell_m or (cx - ring <= 0 and cy - ring <= 0 and cx + ring >= grid_x - 1
+                                         and cy + ring >= grid_y - 1):
+                break
+            ring += 1
+        out[j] = best
+    return out
+
+
+@numba.njit(**_JIT)
+def unsafe_following_m(ex, ey, eh, ev, elen, ewid, evalid, ox, oy, ovx, ovy, olen, owid, ovalid,
+                       min_gap, headway, dt, out):
+    """`scorer.following_penalty`'s metres of unsafe progress per candidate: ego (C, T) centres,
+    heading, speed, size, valid; lead candidates (N, T) centres, velocity, size, valid. Per step,
+    the lead is the nearest object whose centre is ahead along the ego heading and within the
+    summed half widths sideways (gap bumper to bumper); where it is slower than the ego and the gap
+    is below min_gap + headway x ego speed, the step adds (v_ego - v_lead) dt. Fills out (C,)."""
+    for c in range(ex.shape[0]):
+        total = 0.0
+        for t in range(ex.shape[1]):
+            if not evalid[c, t]:
+                continue
+            ch, sh = np.cos(eh[c, t]), np.sin(eh[c, t])
+            best, lead_v = np.inf, 0.0
+            for n in range(ox.shape[0]):
+                if not ovalid[n, t]:
+                    continue
+                dx, dy = ox[n, t] - ex[c, t], oy[n, t] - ey[c, t]
+                along = dx * ch + dy * sh
+                if along <= 0.0 or abs(dy * ch - dx * sh) > 0.5 * (ewid[c, t] + owid[n, t]):
+                    continue
+                gap = along - 0.5 * (elen[c, t] + olen[n, t])
+                if gap < best:
+                    best, lead_v = gap, ovx[n, t] * ch + ovy[n, t] * sh
+            v = ev[c, t]
+            if best < min_gap + headway * v and lead_v < v:
+                total += (v - lead_v) * dt
+        out[c] = total
+
+
+@numba.njit(**_JIT)
+def _wrap_angle(a):
+    """`types.wrap_angle` of a scalar: to (-pi, pi]."""
+    out = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
+    return np.pi if out == -np.pi else out
+
+
+@numba.njit(**_JIT)
+def _wrap_rint(a):
+    """`controller._wrap` of a scalar: to [-pi, pi] by rounding turns."""
+    two_pi = 2.0 * np.pi
+    return a - two_pi * np.rint(a * (1.0 / two_pi))
+
+
+@numba.njit(**_JIT)
+def track_fixed_plans(state, ref, velocity, curvature, horizon, step, q_v, r_a, q_lat, r_s, wheel_base,
+                      stop_speed, stop_gain, accel_tau, steering_tau, max_steering, dt, out):
+    """`controller.track_fixed_plans`'s loop per row: at each of K steps the LQR law of
+    `controller.lqr_law` on the plan's pose k, reference speed and curvature window (the fits
+    velocity, curvature (B, K) sliced, held at the end), then `controller.bicycle_step`.
+    state (B, 7); ref (B, K + 1, 3); q_lat (3,); fills out (B, K, 7). The horizon sums run in index
+    order (the numpy path sums them with matrix products: equal to rounding, tested)."""
+    num, steps = ref.shape[0], ref.shape[1] - 1
+    lever = horizon * step
+    vdt = np.empty(horizon)
+    later = np.empty(horizon)
+    for b in range(num):
+        x, y, h, v, a, steer = state[b, 0], state[b, 1], state[b, 2], state[b, 3], state[b, 4], state[b, 5]
+        for k in range(steps):
+            # the LQR law
+            ref_speed = velocity[b, min(k + horizon, steps - 1)]
+            accel = -lever * q_v * (v - ref_speed) / (lever * q_v * lever + r_a)
+            rx, ry, rh = ref[b, k, 0], ref[b, k, 1], ref[b, k, 2]
+            dx, dy = x - rx, y - ry
+            lateral = -dx * np.sin(rh) + dy * np.cos(rh)
+            heading_err = _wrap_angle(h - rh)
+            for j in range(horizon):
+                vdt[j] = v * step + accel * (j * step * step)
+            acc = 0.0
+            for j in range(horizon - 1, -1, -1):  # later[j] = sum of vdt after j
+                later[j] = acc
+                acc += vdt[j]
+            sum_vdt = 0.0
+            sum_inc = 0.0
+            sum_inc_later = 0.0
+            b0 = 0.0
+            b1 = 0.0
+            for j in range(horizon):
+                inc = vdt[j] * (steer / wheel_base - curvature[b, min(k + j, steps - 1)])
+                b_inc = vdt[j] * (j * step / wheel_base)
+                sum_vdt += vdt[j]
+                sum_inc += inc
+                sum_inc_later += inc * later[j]
+                b0 += b_inc * later[j]
+                b1 += b_inc
+            z0 = lateral + heading_err * sum_vdt + sum_inc_later
+            z1 = _wrap_rint(heading_err + sum_inc)
+            z2 = _wrap_rint(steer)
+            b2 = horizon * step
+            num_ = q_lat[0] * b0 * z0 + q_lat[1] * b1 * z1 + q_lat[2] * b2 * z2
+            den = q_lat[0] * b0 * b0 + q_lat[1] * b1 * b1 + q_lat[2] * b2 * b2 + r_s
+            rate = -num_ / den
+            if ref_speed <= stop_speed and v <= stop_speed:
+                accel = -stop_gain * (v - ref_speed)
+                rate = 0.0
+            # the bicycle
+            lagged_accel = a + dt / (dt + accel_tau) * (accel - a)
+            ideal = steer + dt * rate
+            lagged_steer = steer + dt / (dt + steering_tau) * (ideal - steer)
+            lagged_rate = (lagged_steer - steer) / dt
+            nx = x + v * np.cos(h) * dt
+            ny = y + v * np.sin(h) * dt
+            nh = _wrap_angle(h + v * np.tan(steer) / wheel_base * dt)
+            nv = v + lagged_accel * dt
+            ns = min(max(steer + lagged_rate * dt, -max_steering), max_steering)
+            x, y, h, v, a, steer = nx, ny, nh, nv, lagged_accel, ns
+            out[b, k, 0], out[b, k, 1], out[b, k, 2], out[b, k, 3] = x, y, h, v
+            out[b, k, 4], out[b, k, 5], out[b, k, 6] = a, steer, lagged_rate
+
+
+@numba.njit(**_JIT)
+def drivable_distance(sdf, lo_x, lo_y, res, x, y, out):
+    """`maps.RoadMap.distance_to_drivable` per point (x, y (P,) [m]): the bilinear signed distance
+    raster ``sdf`` (float32) at the point, clamped to the raster, plus the distance beyond it.
+    The array code's arithmetic, in its order: the same bits."""
+    nx, ny = sdf.shape
+    for j in range(x.shape[0]):
+        g0, g1 = (x[j] - lo_x) / res, (y[j] - lo_y) / res
+        gx = min(max(g0, 0.0), nx - 1.001)
+        gy = min(max(g1, 0.0), ny - 1.001)
+        ix, iy = np.int64(gx), np.int64(gy)
+        fx, fy = gx - ix, gy - iy
+        v = (np.float64(sdf[ix, iy]) * (1 - fx) * (1 - fy) + np.float64(sdf[ix + 1, iy]) * fx * (1 - fy)
+             + np.float64(sdf[ix, iy + 1]) * (1 - fx) * fy + np.float64(sdf[ix + 1, iy + 1]) * fx * fy)
+        out[j] = v + np.hypot(g0 - gx, g1 - gy) * res
+
+
+@numba.njit(**_JIT)
+def nearest_path_points(px, py, cell_start, cell_points, ox, oy, cell, nx, ny, x, y, out):
+    """`maps.ReferencePath.project`'s nearest-point search: for each query (x, y (M,)), the index of
+    the nearest path point (px, py (P,)), by rings of grid cells around the query's cell (points
+    sorted by cell: cell_points[cell_start[c]:cell_start[c + 1]], cell c = ix * ny + iy) until no
+    unvisited cell can hold a nearer point. Ties go to the first point found. Fills out (M,)."""
+    for q in range(x.shape[0]):
+        qx, qy = x[q], y[q]
+        cx = np.int64(np.floor((qx - ox) / cell))
+        cy = np.int64(np.floor((qy - oy) / cell))
+        # rings needed to reach the grid at all, and to cover it
+        reach = max(max(-cx, cx - (nx - 1)), max(-cy, cy - (ny - 1)), 0)
+        last = reach + max(nx, ny)
+        best, best_i = np.inf, -1
+        r = reach
+        while r <= last:
+            xlo, xhi = max(cx - r, 0), min(cx + r, nx - 1)
+            ylo, yhi = max(cy - r, 0), min(cy + r, ny - 1)
+            for i in range(xlo, xhi + 1):
+                edge = i == cx - r or i == cx + r
+                j = ylo
+                while j <= yhi:
+                    if edge or j == cy - r or j == cy + r:
+                        c = i * ny + j
+                        for k in range(cell_start[c], cell_start[c + 1]):
+                            p = cell_points[k]
+                            dx, dy = px[p] - qx, py[p] - qy
+                            d = dx * dx + dy * dy
+                            if d < best:
+                                best, best_i = d, p
+                        j += 1
+                    else:  # inside the ring: jump to its far side
+                        j = cy + r if cy + r > j else j + 1
+            # every point of ring r + 1 and beyond is at least r cells away
+            if best_i >= 0 and np.sqrt(best) <= r * cell:
+                break
+            r += 1
+        out[q] = best_i

@@ -26,6 +26,7 @@ SDF_RESOLUTION_M = 0.1
 SDF_EXACT_BAND_M = 0.8  # cells this close to the edge get exact distances
 LANE_GRID_CELL_M = 4.0
 REFERENCE_SPACING_M = 0.25
+PATH_GRID_CELL_M = 2.0  # [m] cell of a reference path's nearest-point grid
 NO_LANE = -1
 
 
@@ -67,6 +68,31 @@ class ReferencePath:
     def _tree(self) -> scipy.spatial.cKDTree:
         return scipy.spatial.cKDTree(self.xy)
 
+    @functools.cached_property
+    def _grid(self) -> tuple:
+        """The path's points bucketed in square cells of PATH_GRID_CELL_M for
+        `kernels.nearest_path_points`: (x, y, cell start (C + 1,), points by cell (P,), origin x,
+        origin y, cell size, cells along x, cells along y)."""
+        xy = np.ascontiguousarray(self.xy, dtype=np.float64)
+        lo = xy.min(0)
+        ij = np.floor((xy - lo) / PATH_GRID_CELL_M).astype(np.int64)
+        nx, ny = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
+        cell = ij[:, 0] * ny + ij[:, 1]
+        order = np.argsort(cell, kind="stable").astype(np.int64)
+        start = np.searchsorted(cell[order], np.arange(nx * ny + 1)).astype(np.int64)
+        return (np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), start, order, float(lo[0]),
+                float(lo[1]), PATH_GRID_CELL_M, nx, ny)
+
+    def nearest_point(self, xy: np.ndarray, compiled: bool = True) -> np.ndarray:
+        """(M,) index of the path point nearest each of the points (M, 2): a compiled grid search
+        (`kernels.nearest_path_points`), or with ``compiled`` False the k-d tree; the same nearest
+        distance (ties may pick another point at it; tested)."""
+        if not compiled or len(xy) == 0:
+            return self._tree.query(xy)[1]
+        out = np.empty(len(xy), np.int64)
+        kernels.nearest_path_points(*self._grid, np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), out)
+        return out
+
     @property
     def length(self) -> float:
         return float(self.s[-1])
@@ -75,7 +101,7 @@ class ReferencePath:
         """Arc length s [m], signed lateral offset [m] (left +) and path heading at points (...,2)."""
         pts = np.asarray(xy, dtype=np.float64)
         flat = pts.reshape(-1, 2)
-        _, i = self._tree.query(flat)
+        i = self.nearest_point(flat)
         h = self.heading[i]
         d = flat - self.xy[i]
         along = d[:, 0] * np.cos(h) + d[:, 1] * np.sin(h)
@@ -95,6 +121,36 @@ def polyline_heading(points: np.ndarray) -> np.ndarray:
     d = np.diff(points, axis=0)
     h = np.arctan2(d[:, 1], d[:, 0])
     return np.r_[h, h[-1:]]
+
+
+def _distance_to(feature: np.ndarray, res: float) -> np.ndarray:
+    """Euclidean distance [m] of every cell (of side ``res`` [m]) to the nearest True cell of
+    ``feature``: the bits of ``scipy.ndimage.distance_transform_edt(~feature) * res``, 2-3x
+    sooner (kernels)."""
+    if not feature.any():
+        return scipy.ndimage.distance_transform_edt(~feature) * res
+    return kernels.distance_to_features(feature, float(res))
+
+
+def _nearest_segment_distance(x: np.ndarray, y: np.ndarray, segs: np.ndarray, cell_m: float = 2.0) -> np.ndarray:
+    """Distance [m] of points (x, y) to the nearest segment segs (S, 4) = (ax, ay, bx, by): the bits
+    of ``shapely.STRtree(segments).query_nearest(points, return_distance=True)`` (the same GEOS
+    arithmetic in kernels), several times sooner: segments are listed per cell of a grid."""
+    lo = np.minimum(segs[:, :2], segs[:, 2:]).min(0)
+    c0 = np.floor((np.minimum(segs[:, :2], segs[:, 2:]) - lo) / cell_m).astype(np.int64)  # (S, 2)
+    c1 = np.floor((np.maximum(segs[:, :2], segs[:, 2:]) - lo) / cell_m).astype(np.int64)
+    grid_x, grid_y = c1.max(0) + 1
+    span = c1 - c0 + 1
+    seg = np.repeat(np.arange(len(segs)), span[:, 0] * span[:, 1])
+    k = np.arange(len(seg)) - np.repeat(np.cumsum(span[:, 0] * span[:, 1]) - span[:, 0] * span[:, 1],
+                                        span[:, 0] * span[:, 1])  # index within the segment's box
+    cid = (c0[seg, 0] + k // span[seg, 1]) * grid_y + c0[seg, 1] + k % span[seg, 1]
+    order = np.argsort(cid, kind="stable")
+    cell_start = np.searchsorted(cid[order], np.arange(grid_x * grid_y + 1))
+    return kernels.nearest_segment_distance(
+        np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+        np.ascontiguousarray(segs, dtype=np.float64), float(lo[0]), float(lo[1]), float(cell_m),
+        int(grid_x), int(grid_y), cell_start.astype(np.int64), seg[order].astype(np.int64))
 
 
 class RoadMap:
@@ -284,8 +340,8 @@ class RoadMap:
             inside, iterations=2)
         ex, ey = np.nonzero(edge)
         inside[ex, ey] = shapely.contains_xy(self.drivable, lo[0] + ex * res, lo[1] + ey * res)
-        outside_d = scipy.ndimage.distance_transform_edt(~inside) * res
-        inside_d = scipy.ndimage.distance_transform_edt(inside) * res
+        outside_d = _distance_to(inside, res)
+        inside_d = _distance_to(~inside, res)
         # cell centres: half a cell from the boundary on either side
         sdf = np.where(inside, -(inside_d - 0.5 * res), outside_d - 0.5 * res)
         # Near the edge, where the compliance thresholds live, use exact distances: the
@@ -294,17 +350,24 @@ class RoadMap:
         if len(bx) and not self.drivable.is_empty:
             rings = shapely.get_rings(shapely.get_parts(self.drivable))
             coords = [np.asarray(r.coords) for r in rings]
-            segs = shapely.linestrings(np.concatenate(
-                [np.stack([c[:-1], c[1:]], 1) for c in coords if len(c) > 1]))
-            _, dist = shapely.STRtree(segs).query_nearest(
-                shapely.points(lo[0] + bx * res, lo[1] + by * res), return_distance=True,
-                all_matches=False)
+            segs = np.concatenate([np.concatenate([c[:-1, :2], c[1:, :2]], 1) for c in coords if len(c) > 1])
+            dist = _nearest_segment_distance(lo[0] + bx * res, lo[1] + by * res, segs)
             sdf[bx, by] = np.where(inside[bx, by], -dist, dist)
         self._sdf = sdf.astype(np.float32)
         self._sdf_lo, self._sdf_res = lo, res
 
     def distance_to_drivable(self, xy: np.ndarray) -> np.ndarray:
         """Signed distance [m] of points (...,2) to the drivable edge: > 0 outside, < 0 inside."""
+        pts = np.asarray(xy, dtype=np.float64)
+        flat = pts.reshape(-1, 2)
+        out = np.empty(len(flat))
+        kernels.drivable_distance(self._sdf, float(self._sdf_lo[0]), float(self._sdf_lo[1]), float(self._sdf_res),
+                                  np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1]), out)
+        return out.reshape(pts.shape[:-1])
+
+    def distance_to_drivable_array(self, xy: np.ndarray) -> np.ndarray:
+        """`distance_to_drivable` as array code (bilinear raster lookup plus the distance beyond
+        the raster): the compiled kernel's reference, bit for bit (tested)."""
         pts = np.asarray(xy, dtype=np.float64)
         g = (pts - self._sdf_lo) / self._sdf_res
         nx, ny = self._sdf.shape
@@ -375,8 +438,9 @@ class LaneHits:
     lateral: np.ndarray  # (..., M) signed offset from its centreline, left + [m]
     heading: np.ndarray  # (..., M) centreline heading there [rad]
 
-    def best(self, heading: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(lane, s, lane heading) of the best hit per point, as `RoadMap.assign_lanes` ranks them:
+    def best(self, heading: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """(lane, s, lane heading, lateral offset [m]) of the best hit per point, as
+        `RoadMap.assign_lanes` ranks them:
         the smallest |lateral| + 10 |heading difference|; only points in several lanes are ranked."""
         shape, m = self.lane.shape[:-1], self.lane.shape[-1]
         num = int(np.prod(shape))
@@ -384,10 +448,10 @@ class LaneHits:
         use_heading = heading is not None
         h = (np.broadcast_to(np.asarray(heading, dtype=self.heading.dtype), shape).reshape(-1) if use_heading
              else np.zeros(0, self.heading.dtype))
-        lane, s, lane_heading = np.empty(num, np.int64), np.empty(num), np.empty(num)
+        lane, s, lane_heading, lateral = np.empty(num, np.int64), np.empty(num), np.empty(num), np.empty(num)
         kernels.best_hits(flat(self.lane), flat(self.s), flat(self.lateral), flat(self.heading),
-                          np.ascontiguousarray(h), use_heading, lane, s, lane_heading)
-        return lane.reshape(shape), s.reshape(shape), lane_heading.reshape(shape)
+                          np.ascontiguousarray(h), use_heading, lane, s, lane_heading, lateral)
+        return lane.reshape(shape), s.reshape(shape), lane_heading.reshape(shape), lateral.reshape(shape)
 
 
 class MetricLaneGrid:

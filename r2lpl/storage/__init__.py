@@ -10,8 +10,9 @@ Depends on nothing else of ours (stdlib, pyarrow, duckdb only).
 - ``resume``: ``stage_key``, ``code_version``, ``cached``, ``check``.
 - ``drive_log`` (``DriveLog``, ``Boxes``, ``MapLayers``) and ``mcap_log`` (``write_drive``, ``read_drive``):
   one drive as arrays and as an MCAP file (imported where used: they bring protobuf).
+- ``views``: ``DERIVED_VIEWS`` (SQL views over the Parquet views: ``round_diagnostics``).
 """
 
-from r2lpl.storage import catalog, resume, schemas, store
+from r2lpl.storage import catalog, resume, schemas, store, views
 
-__all__ = ["catalog", "resume", "schemas", "store"]
+__all__ = ["catalog", "resume", "schemas", "store", "views"]

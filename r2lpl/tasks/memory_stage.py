@@ -112,6 +112,17 @@ def measured_difficulty(root: str, train: common.StageResult) -> dict[str, float
     return dict(zip(agg.column("sample_id").to_pylist(), agg.column("loss_as_mean").to_pylist()))
 
 
+def measured_responses(root: str, train: common.StageResult) -> dict[str, list[float]]:
+    """The trained policy's logits at each new sample's target_ids, by sample id (the train
+    stage's ``responses``; empty when it wrote none: a round that did not train)."""
+    st, _ = common.open_store(str(root))
+    refs = [f for f in train.files if posixpath.basename(f.rel_path) == "responses.parquet"]
+    if not refs:
+        return {}
+    t = pq.read_table(st.abspath(refs[0].rel_path), columns=["sample_id", "response_logits"])
+    return dict(zip(t.column("sample_id").to_pylist(), t.column("response_logits").to_pylist()))
+
+
 def update_memory_stage(root: str, run: str, round_: int, previous: common.StageResult | None,
                         targets: Sequence[common.StageResult], train: common.StageResult,
                         cfg: memory_lib.MemoryConfig) -> common.StageResult:
@@ -122,7 +133,8 @@ def update_memory_stage(root: str, run: str, round_: int, previous: common.Stage
     st, cat = common.open_store(str(root))
     prev_files = list(memory_refs(previous)) if previous is not None else []
     target_files = [f for res in targets for f in res.files]
-    loss_files = [f for f in train.files if _LOSSES_FILE.match(posixpath.basename(f.rel_path))]
+    loss_files = [f for f in train.files if _LOSSES_FILE.match(posixpath.basename(f.rel_path))
+                  or posixpath.basename(f.rel_path) == "responses.parquet"]
     inputs = [f.sha256 for f in (*prev_files, *target_files, *loss_files)]
 
     def compute(key: str) -> list[common.ArtifactRef]:
@@ -138,7 +150,8 @@ def update_memory_stage(root: str, run: str, round_: int, previous: common.Stage
         rel_table = st.artifact_path(run, round_, STAGE, "memory")
         rel_npz = st.artifact_path(run, round_, STAGE, "samples", ext="npz")
         table, mem_samples = memory_lib.update_memory(prev, (new_table, new_samples), measured_difficulty(root, train),
-                                           round_, cfg, samples_path=rel_npz)
+                                           round_, cfg, samples_path=rel_npz,
+                                           responses=measured_responses(root, train))
         mem_samples.save(st.abspath(rel_npz))  # atomic
         out = [common.register(cat, run=run, round_=round_, stage=STAGE, shard=None, name="samples",
                                file=common.file_of(st, rel_npz, mem_samples.size), key=key, fmt="npz"),

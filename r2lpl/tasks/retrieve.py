@@ -10,7 +10,8 @@ that step), `retrieve_target` reads as METHOD.md §5's steps:
 4. signals     — `normalised_rule_score` (q-bar), `reference_consistency` (c^ref),
                  `expert_consistency` (c^E);
 5. scores      — `target_scores`: class weights and the near-log gate;
-6. target      — the top 256 positive anchors as a `RetrievedTarget`.
+6. target      — the top 256 positive anchors as a `RetrievedTarget`; a frame whose best score
+                 y* <= min_best_score (code: 0.15) is `Unrecoverable` with LOW_BEST_SCORE.
 
 Mode "road" (METHOD.md §7, RoaD-style SFT) replaces 2-6 by `road_target`: the logged expert
 future re-anchored at the rollout state, its nearest anchors by distance, no Q filter.
@@ -26,7 +27,7 @@ import dataclasses
 import enum
 import time
 import typing
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
 
@@ -43,7 +44,8 @@ Mode = Literal["r2", "road"]
 MODES = typing.get_args(Mode)
 NO_VALID_ANCHOR = "no_valid_anchor"  # every preselected anchor has Q = 0
 NO_EXPERT_FUTURE = "no_expert_future"  # RoaD mode: the log has no future at this step
-UNRECOVERABLE_REASONS = (NO_VALID_ANCHOR, NO_EXPERT_FUTURE)
+LOW_BEST_SCORE = "low_best_score"  # y* <= min_best_score: the code's frame filter
+UNRECOVERABLE_REASONS = (NO_VALID_ANCHOR, NO_EXPERT_FUTURE, LOW_BEST_SCORE)
 Controller = Literal["lqr-batch", "lqr", "none"]
 CONTROLLERS = typing.get_args(Controller)
 SCORE_HORIZON_STEPS = 40  # 4 s of logged futures at 0.1 s are needed beyond "now"
@@ -111,6 +113,8 @@ class RetrievalConfig:
     near_gate_min: Annotated[float, configs.field("... and at least this stay positive")] = 0.75
     # 6. stored target
     top_k: Annotated[int, configs.field("positive anchors stored per target", ge=1)] = 256
+    min_best_score: Annotated[Optional[float], configs.field(
+        "(code; METHOD.md §5.6) drop a frame whose best score y* <= this; None: keep all")] = 0.15
     # RoaD mode (ours): the pretraining "distance" kernel (model.targets.TargetConfig defaults)
     road_num_nearest: Annotated[int, configs.field("(ours) RoaD mode: the nearest anchors kept", ge=1)] = 128
     road_temperature_m: Annotated[float, configs.field(
@@ -127,7 +131,8 @@ class SceneState:
 
     ``agents_future`` (N, 41) the logged objects from now (index 0) at 0.1 s, ego excluded,
     invalid past the log's end; ``expert_future`` (41, 3) the logged ego's rear-axle poses
-    from now and ``expert_speed_mps`` (41,), with ``expert_valid`` (41,).
+    from now and ``expert_speed_mps`` (41,), with ``expert_valid`` (41,); ``light_lanes`` (K,)
+    the road-map lanes with a light and ``light_states`` (K, 41) their TrafficLight codes from now.
     """
 
     scenario_id: str
@@ -142,6 +147,8 @@ class SceneState:
     expert_speed_mps: np.ndarray
     expert_valid: np.ndarray
     dt: float  # [s]
+    light_lanes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))  # (K,) lane indices
+    light_states: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 41), np.int8))  # (K, 41) from now
 
     def expert_at_anchor_times(self) -> tuple[np.ndarray, np.ndarray]:
         """The logged ego's rear-axle poses (20, 3) and validity (20,) at ANCHOR_TIMES_S."""
@@ -193,6 +200,7 @@ class Unrecoverable:
     recoverability: RecoverabilityClass
     deviation: Deviation
     num_preselected: int
+    best_score: float | None = None  # y* of a frame the score filter dropped (LOW_BEST_SCORE)
 
 
 Outcome = Union[RetrievedTarget, Unrecoverable]
@@ -264,10 +272,15 @@ def preselect_anchors(anchors_map_frame: np.ndarray, route: maps_lib.ReferencePa
 def rule_scores(scene: SceneState, anchors_map_frame: np.ndarray, cfg: RetrievalConfig = RetrievalConfig()
                 ) -> scorer_lib.ScoreResult:
     """METHOD.md §5 step 3: Q of map-frame anchors (C, 20, 3) at the scene's state, each driven
-    by the tracker from the current dynamic state (``cfg.controller``) against the logged objects."""
+    by the tracker from the current dynamic state (``cfg.controller``) against the logged objects,
+    progress capped by the logged expert's over the horizon, the logged lights at the same times."""
+    ends = [0, SCORE_HORIZON_STEPS]
+    context = scorer_lib.ScoreContext.from_state(
+        scene.ego_state, scorer_lib.expert_progress(scene.route, scene.expert_future[ends], scene.expert_valid[ends]),
+        scene.light_lanes, scene.light_states[:, 1:])
     return targets_lib.score_anchors(scene.ego_state, anchors_map_frame, anchors_lib.ANCHOR_TIMES_S,
                                      scene.agents_future, scene.categories, scene.road_map, scene.route,
-                                     cfg.scorer, cfg.controller)
+                                     cfg.scorer, cfg.controller, context)
 
 
 # ----------------------------------------------------------------------------- 4. signals
@@ -358,6 +371,11 @@ def target_scores(q: np.ndarray, c_ref: np.ndarray, c_e: np.ndarray, cls: Recove
     return y, relaxed
 
 
+def keeps_frame(best_score: float, cfg: RetrievalConfig = RetrievalConfig()) -> bool:
+    """METHOD.md §5.6 (code): a frame stays only if its best score y* > min_best_score (None: always)."""
+    return cfg.min_best_score is None or best_score > cfg.min_best_score
+
+
 def top_positive(ids: np.ndarray, y: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """METHOD.md §5 step 6: the (<= k) positive anchors' ids and scores, best first (ties by id)."""
     pos = np.flatnonzero(y > 0)
@@ -408,6 +426,9 @@ def retrieve_target(scene: SceneState, library: anchors_lib.AnchorLibrary,
     y, relaxed = target_scores(q, c_ref, c_e, cls, cfg)
     top_ids, top_y = top_positive(ids, y, cfg.top_k)
     clock.lap("signals")
+    if not keeps_frame(float(top_y[0]), cfg):
+        return Unrecoverable(LOW_BEST_SCORE, f"best score y* = {top_y[0]:.3f} <= {cfg.min_best_score}", cls, dev,
+                             len(ids), float(top_y[0]))
     best_q = float(q[np.searchsorted(ids, top_ids[0])])
     return RetrievedTarget(top_ids, top_y, float(top_y[0]), best_q, cls, dev, len(ids), int(valid.sum()), relaxed)
 

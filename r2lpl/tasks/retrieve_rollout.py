@@ -52,19 +52,28 @@ def restore_scene(source: runner_lib.SimBatch | types.Scenario, step: int, ego_s
         road_map = source.maps[row]
         route = source.routes[row] if route is None else route
         scenario_id, dt = source.scenario_ids[row], source.dt
+        keep = source.light_lanes[row] >= 0
+        light_lanes, light_states = source.light_lanes[row][keep], source.light_states[row][keep]
     else:
         if road_map is None:
             raise ValueError(f"restore_scene(scenario {source.scenario_id!r}): pass its road_map")
         log, categories = source.tracks, np.asarray(source.categories)
         route = runner_lib.route_reference_path(source, road_map) if route is None else route
         scenario_id, dt = source.scenario_id, source.dt
+        lights = sorted(source.traffic_lights.items())
+        light_lanes = np.array([road_map.lane_index[k] for k, _ in lights], np.int64)
+        light_states = np.array([v for _, v in lights], np.int8).reshape(len(lights), log.shape[-1])
     window = log_window(log, step, retrieve_lib.SCORE_HORIZON_STEPS + 1)  # (N, 41)
+    states_now = np.zeros((len(light_lanes), retrieve_lib.SCORE_HORIZON_STEPS + 1), np.int8)  # UNKNOWN past the log
+    part = light_states[:, step:step + retrieve_lib.SCORE_HORIZON_STEPS + 1]
+    states_now[:, :part.shape[1]] = part
     agents = window.map(lambda a: a[1:])
     ego = window.map(lambda a: a[0])
     x, y = controller_lib.center_to_rear_axle(ego.x, ego.y, ego.heading)
     expert = np.stack([x, y, ego.heading], -1)
     return retrieve_lib.SceneState(scenario_id, int(step), np.asarray(ego_state, dtype=np.float64), ego_history, agents,
-                      categories[1:], road_map, route, expert, np.hypot(ego.vx, ego.vy), ego.valid.copy(), dt)
+                      categories[1:], road_map, route, expert, np.hypot(ego.vx, ego.vy), ego.valid.copy(), dt,
+                      light_lanes, states_now)
 
 
 def log_window(tr: types.Trajectory, start: int, length: int) -> types.Trajectory:
@@ -283,7 +292,7 @@ def _target_row(f: dict, scene: retrieve_lib.SceneState, out: retrieve_lib.Outco
         "discarded": not kept, "discard_reason": None if kept else out.reason, "mode": cfg.mode,
         "target_ids": out.anchor_ids.tolist() if kept else [],
         "target_scores": out.scores.tolist() if kept else [],
-        "best_score": float(out.best_score) if kept else None,
+        "best_score": float(out.best_score) if out.best_score is not None else None,
         "best_q": nan_none(out.best_q) if kept else None,
         "policy_anchor_index": policy_anchor if policy_anchor >= 0 else None,
         "failure_step": f["failure_step"], "steps_to_failure": f["steps_to_failure"],

@@ -109,7 +109,7 @@ def test_metric_lane_hits_and_best_lane_agree_with_lane_candidates_and_assign_la
         assert ours == theirs, (k, xy[k])
     several = np.array([len(set(h[h >= 0].tolist())) > 1 for h in hits.lane])
     assert several.sum() > 100  # the junction's overlaps are exercised
-    lane, s, _ = hits.best(heading)
+    lane, s, _, _ = hits.best(heading)
     ref_lane, ref_s, _ = road.assign_lanes(xy, heading)
     np.testing.assert_array_equal(lane, ref_lane)
     # the same arc up to the joint overlap: both accept a point 0.5 m past an inner joint of a
@@ -117,3 +117,52 @@ def test_metric_lane_hits_and_best_lane_agree_with_lane_candidates_and_assign_la
     np.testing.assert_allclose(s, ref_s, atol=0.5)
     assert np.mean(np.abs(s - ref_s)[lane >= 0] < 1e-3) > 0.95
     assert np.isnan(s[lane < 0]).all() and (lane >= 0).sum() > 1000
+
+
+def test_the_compiled_distance_transform_gives_scipys_bits_on_random_masks() -> None:
+    import scipy.ndimage
+
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        nx, ny = rng.integers(1, 40, 2)
+        feature = rng.random((nx, ny)) < rng.choice([0.01, 0.05, 0.3, 0.9])
+        feature[rng.integers(nx), rng.integers(ny)] = True
+        want = scipy.ndimage.distance_transform_edt(~feature) * 0.1
+        assert maps._distance_to(feature, 0.1).tobytes() == want.tobytes()
+    empty = np.zeros((3, 4), bool)  # nothing to be near: scipy's answer, whatever it is
+    assert maps._distance_to(empty, 0.1).tobytes() == (scipy.ndimage.distance_transform_edt(~empty) * 0.1).tobytes()
+
+
+def test_the_gridded_nearest_segment_search_gives_shapelys_bits() -> None:
+    rng = np.random.default_rng(1)
+    a = rng.uniform(-20, 20, (300, 2))
+    segs = np.concatenate([a, a + rng.normal(0, 3, (300, 2))], 1)
+    segs[:5, 2:] = segs[:5, :2]  # degenerate segments (repeated ring points)
+    segs[5] = [-30.0, -30.0, 30.0, 25.0]  # one long diagonal
+    x, y = rng.uniform(-40, 40, 2000), rng.uniform(-40, 40, 2000)  # inside the grid and beyond it
+    _, want = shapely.STRtree(shapely.linestrings(segs.reshape(-1, 2, 2))).query_nearest(
+        shapely.points(x, y), return_distance=True, all_matches=False)
+    for cell_m in (0.5, 2.0, 50.0):
+        assert maps._nearest_segment_distance(x, y, segs, cell_m).tobytes() == want.tobytes()
+
+
+def test_the_compiled_drivable_distance_equals_the_array_code_bit_for_bit() -> None:
+    road = maps.RoadMap(_curve_map())
+    rng = np.random.default_rng(0)
+    lo, hi = road._sdf_lo - 30.0, road._sdf_lo + np.array(road._sdf.shape) * road._sdf_res + 30.0
+    pts = rng.uniform(lo, hi, (5000, 2))  # inside the raster and beyond every edge
+    np.testing.assert_array_equal(road.distance_to_drivable(pts), road.distance_to_drivable_array(pts))
+    assert road.distance_to_drivable(pts.reshape(50, 100, 2)).shape == (50, 100)
+
+
+def test_the_grid_nearest_path_point_is_as_near_as_the_kd_trees() -> None:
+    road = maps.RoadMap(_curve_map())
+    path = road.reference_path([road.data.lanes[0].lane_id])
+    rng = np.random.default_rng(1)
+    lo, hi = path.xy.min(0) - 80.0, path.xy.max(0) + 80.0
+    pts = np.concatenate([rng.uniform(lo, hi, (3000, 2)),  # far and near
+                          path.xy[::7] + rng.normal(0.0, 1.0, (len(path.xy[::7]), 2))])  # on the path
+    grid, tree = path.nearest_point(pts), path.nearest_point(pts, compiled=False)
+    d = lambda i: np.hypot(*(path.xy[i] - pts).T)  # noqa: E731
+    np.testing.assert_array_equal(d(grid), d(tree))
+    assert (grid == tree).mean() > 0.99  # only exact ties may differ
