@@ -42,7 +42,8 @@ def stage_config(cls: type[T]) -> type[T]:
             try:
                 _adapter(type(self), f.name).validate_python(value)
             except pydantic.ValidationError as e:
-                raise ValueError(f"{type(self).__name__}.{f.name}: {e.errors()[0]['msg']}, got {value!r}") from None
+                label = getattr(type(self), LABEL, type(self).__name__)
+                raise ValueError(f"{label} {f.name}: {e.errors()[0]['msg']}, got {value!r}") from None
 
     cls.__post_init__ = __post_init__
     return dataclasses.dataclass(frozen=True)(cls)
@@ -54,6 +55,7 @@ def _adapter(cls: type, name: str) -> pydantic.TypeAdapter:
     return pydantic.TypeAdapter(hint)
 
 
+LABEL = "label"  # ClassVar name: the stage's name in error messages ("retrieval mode: ...")
 NOT_KEYED = "not_keyed"  # ClassVar name: fields that change how fast a stage runs, never what it writes
 
 

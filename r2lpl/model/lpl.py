@@ -28,7 +28,7 @@ import dataclasses
 import math
 import time
 import typing
-from typing import Annotated, Callable, Literal, Optional
+from typing import Annotated, Callable, ClassVar, Literal, Optional
 
 import numpy as np
 import torch
@@ -48,6 +48,7 @@ class LPLConfig:
     """METHOD.md §6 numbers as defaults (paper, or its code where marked); the rest is ours.
     Baselines (METHOD.md §7): R²-style SFT = use_memory, use_der, use_expert_mix all false;
     expert-log SFT = expert_only; R²LPL without expert mix = use_expert_mix false."""
+    label: ClassVar[str] = "lpl"
 
     lambda_rep: Annotated[float, configs.field("λ_rep on E_M L_AS (paper)", ge=0.0)] = 1.0
     lambda_der: Annotated[float, configs.field("λ_DER on E_M L_DER (paper)", ge=0.0)] = 0.25

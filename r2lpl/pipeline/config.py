@@ -46,6 +46,7 @@ class ConfigError(ValueError):
 @configs.stage_config
 class RunnerConfig:
     """Where tasks run: threads, worker processes, or a Dask cluster (local, or an address)."""
+    label: ClassVar[str] = "runner"
 
     task_runner: Annotated[TaskRunnerName, configs.field("threads | processes | dask")] = "processes"
     workers: Annotated[int, configs.field("worker threads, processes or Dask workers", ge=1)] = 2
@@ -83,6 +84,7 @@ class RoclConfig:
     of the rollout/mine/retrieve/lpl/memory sections (VARIANTS), which a file or an override
     may still change.
     """
+    label: ClassVar[str] = "rocl"
 
     rounds: Annotated[int, configs.field("R of the `loop` deployment (the paper: 5)", ge=1)] = 5
     variant: Annotated[Variant, configs.field("METHOD.md §7 variant: the section values of VARIANTS")] = "r2lpl"

@@ -5,7 +5,7 @@ imports it before a flow's server is chosen); the tasks are in `evaluate_stage`.
 from __future__ import annotations
 
 import dataclasses
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 from r2lpl import configs
 from r2lpl.sim import runner as sim_runner
@@ -14,6 +14,7 @@ from r2lpl.sim import runner as sim_runner
 @configs.stage_config
 class EvaluateConfig:
     """Closed-loop evaluation: every planner x agents mode, the set cut into shards."""
+    label: ClassVar[str] = "evaluate"
 
     planners: Annotated[list[str], configs.field(
         "planners evaluated besides the round's policy (log-replay, idm, pdm, ...)", min_length=1)

@@ -36,7 +36,7 @@ Pure functions, no Prefect: the resumable task is `memory_stage.memory_update_ta
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Mapping, Sequence
+from typing import Annotated, ClassVar, Literal, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -52,6 +52,7 @@ NO_REASON = "none"  # primary reason of a sample with no reason (not expected fr
 @configs.stage_config
 class MemoryConfig:
     """METHOD.md §6 memory numbers (code) as defaults."""
+    label: ClassVar[str] = "memory"
 
     capacity: Annotated[int, configs.field("C: samples the memory keeps", ge=1)] = 4096
     w_failure: Annotated[float, configs.field("w_F: utility of a failure reason")] = 1.0

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import numpy as np
 import pyarrow as pa
@@ -37,6 +37,7 @@ STAGE = "mine"
 @configs.stage_config
 class MiningConfig:
     """METHOD.md §4 numbers; every field's default is the paper's (or its code's, marked)."""
+    label: ClassVar[str] = "mining"
 
     failure_window_steps: Annotated[int, configs.field("W_F [steps of 0.1 s]", ge=0)] = 40
     risk_window_steps: Annotated[int, configs.field("W_R [steps]", ge=0)] = 10

@@ -5,7 +5,7 @@ flow's server is chosen); the tasks are in `pretrain_stage`."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any, ClassVar, Optional
 
 from r2lpl import configs
 from r2lpl.model import anchors as anchors_lib
@@ -16,6 +16,7 @@ from r2lpl.tasks import scenarios as scenarios_lib
 @configs.stage_config
 class PretrainConfig:
     """Imitation pretraining of the anchor planner on expert samples (model.train.pretrain)."""
+    label: ClassVar[str] = "pretrain"
 
     preset: Annotated[anchors_lib.Preset, configs.field(
         "planner size and anchor count K (model.planner.PlannerConfig.preset, model.anchors.PRESET_K)")] = "cpu"

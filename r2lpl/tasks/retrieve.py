@@ -27,7 +27,7 @@ import dataclasses
 import enum
 import time
 import typing
-from typing import Annotated, Literal, Optional, Union
+from typing import Annotated, ClassVar, Literal, Optional, Union
 
 import numpy as np
 
@@ -64,6 +64,7 @@ class RecoverabilityClass(enum.IntEnum):
 @configs.stage_config
 class RetrievalConfig:
     """METHOD.md §5 numbers as defaults; fields marked "ours" are not in METHOD.md."""
+    label: ClassVar[str] = "retrieval"
 
     mode: Annotated[Mode, configs.field(
         "r2: retrieved targets | road: the log re-anchored (RoaD-style SFT, the ablation)")] = "r2"

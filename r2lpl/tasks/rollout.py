@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
-from typing import Annotated, Any, Callable, Literal, Sequence
+from typing import Annotated, Any, Callable, ClassVar, Literal, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -51,6 +51,7 @@ def _write_logs_switch(v: Any) -> Any:
 @configs.stage_config
 class RolloutConfig:
     """How pi_r is rolled out: METHOD.md §4 (0.1 s, NR); the tracker as in evaluation (lqr)."""
+    label: ClassVar[str] = "rollout"
 
     controller: Annotated[runner_lib.Controller, configs.field("the ego tracker, as in evaluation")] = "lqr"
     batch_size: Annotated[int, configs.field("scenarios in lockstep, one map per batch", ge=1)] = 64

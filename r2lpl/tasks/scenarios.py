@@ -16,6 +16,7 @@ from r2lpl.sim.synthetic import splits
 @configs.stage_config
 class ScenariosConfig:
     """Which scenario set: a synthetic split (generated, seeded), or a FORMAT.md folder."""
+    label: ClassVar[str] = "scenarios"
 
     split: Annotated[splits.Split, configs.field("the synthetic split to generate")] = "synth-random"
     num: Annotated[Optional[int], configs.field("scenarios per type; None: the split's", ge=1)] = 1
