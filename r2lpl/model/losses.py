@@ -10,6 +10,9 @@ sample's stored dimensions, and `lpl_objective`, the weighted sum of the round's
 
 from __future__ import annotations
 
+import typing
+from typing import Literal
+
 import torch
 
 _POSITIVE_KEY = 3.0  # sort keys: positives first, then supervised zeros, then random anchors;
@@ -26,7 +29,8 @@ def mean_over_valid(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return (values * valid).sum() / valid.sum().clamp(min=1.0)
 
 
-TEACHER_TARGETS = ("argmax", "soft")  # L_AS's first term: -log q^θ_{i*} (METHOD.md §3) | soft CE over P
+TeacherTarget = Literal["argmax", "soft"]  # L_AS's first term: -log q^θ_{i*} (METHOD.md §3) | soft CE over P
+TEACHER_TARGETS = typing.get_args(TeacherTarget)
 
 
 def loss_positives(target_scores: torch.Tensor, candidate_mask: torch.Tensor,

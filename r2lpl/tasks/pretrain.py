@@ -1,266 +1,42 @@
-"""Stage `pretrain`: the base planner pi_0 by imitation of the expert (METHOD.md §1-3).
-
-Thin wrappers over the model package (issue 4), each a resumable stage of round 0:
-1. `make_anchors`: k-means anchor library over the training set's expert futures
-   (``pretrain/anchors.npz``; model.anchors);
-2. `make_samples`: expert-state samples, split train/val by scenario
-   (``pretrain/samples-train.npz``, ``samples-val.npz``; model.samples.expert_samples,
-   held-out scenarios by model.train.split_holdout);
-3. `train_planner`: model.train.pretrain → ``train/checkpoint.pt`` (model.checkpoint format).
-With ``base_checkpoint`` set, steps 1 and 3 take that checkpoint's library and weights instead.
-Outside round 0, `make_set_samples` makes the expert-state samples of a whole set (expert-log
-SFT trains on the rounds' own set: ``round=<r>/expert-samples/``).
-"""
+"""The pretrain stage's config: the base planner's preset, its set, samples and schedule (the
+rule itself is `model.train.pretrain`). No Prefect here (the run config imports it before a
+flow's server is chosen); the tasks are in `pretrain_stage`."""
 
 from __future__ import annotations
 
 import dataclasses
-import os
-import pathlib
-import shutil
-from typing import TYPE_CHECKING, Any
+from typing import Annotated, Any, ClassVar, Optional
 
-import pydantic
-from prefect import task
-from prefect.cache_policies import NO_CACHE
-
-from r2lpl.tasks import common
-from r2lpl.tasks import scenarios as scenarios_task
-
-if TYPE_CHECKING:
-    from r2lpl.pipeline import config as config_lib
-
-ROUND = 0  # pi_0 is the input of round 1
+from r2lpl import configs
+from r2lpl.model import anchors as anchors_lib
+from r2lpl.model import targets as targets_lib
+from r2lpl.tasks import scenarios as scenarios_lib
 
 
-class PretrainRef(pydantic.BaseModel):
-    model_config = pydantic.ConfigDict(frozen=True)
+@configs.stage_config
+class PretrainConfig:
+    """Imitation pretraining of the anchor planner on expert samples (model.train.pretrain)."""
+    label: ClassVar[str] = "pretrain"
 
-    anchors: common.ArtifactRef
-    samples_train: common.ArtifactRef
-    samples_val: common.ArtifactRef | None
-    checkpoint: common.ArtifactRef
-
-
-def _section(cfg: "config_lib.PretrainConfig", *fields: str) -> dict:
-    return {k: v for k, v in cfg.key_section().items() if k in fields}
-
-
-def make_anchors(root: str, run: str, scen: scenarios_task.ScenarioSetRef,
-                 cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
-    from r2lpl.model import anchors, train
-
-    st, cat = common.open_store(root)
-
-    def compute(key: str) -> list[common.ArtifactRef]:
-        if cfg.base_checkpoint:
-            lib = base_model(cfg)[1]
-        else:
-            lib = train.build_library(scenarios_task.load_set(root, scen), anchors.PRESET_K[cfg.preset],
-                                      seed=cfg.seed, stride_steps=cfg.stride_steps)
-        rel = st.artifact_path(run, ROUND, "pretrain", "anchors", ext="npz")
-        anchors.save_library(lib, st.abspath(rel))  # atomic
-        return [common.register(cat, run=run, round_=ROUND, stage="anchors", shard=None, name="anchors",
-                                file=common.file_of(st, rel, lib.size), key=key, fmt="npz")]
-
-    res = common.run_stage(root, run=run, round_=ROUND, stage="anchors",
-                           section=_section(cfg, "preset", "seed", "stride_steps", "base_checkpoint"),
-                           inputs=[scen.sha256, *base_inputs(cfg)], compute=compute)
-    return res.files[0]
-
-
-def base_model(cfg: "config_lib.PretrainConfig"):
-    """(model, library, meta) of ``base_checkpoint``, refused (one line naming the field and
-    the file) when it is missing, unreadable or made with another preset."""
-    from r2lpl.model import checkpoint, planner
-
-    path = cfg.base_checkpoint
-    try:
-        model, lib, meta = checkpoint.load_checkpoint(path)
-    except ValueError as e:
-        raise ValueError(f"pretrain.base_checkpoint: {e}") from None
-    want = planner.PlannerConfig.preset(cfg.preset)
-    have = dataclasses.replace(model.cfg, num_anchors=want.num_anchors)
-    if have != want:
-        raise ValueError(f"pretrain.base_checkpoint: {path}: a planner unlike preset {cfg.preset!r}; "
-                         f"give a {cfg.preset} checkpoint or set pretrain.preset to its preset")
-    return model, lib, meta
-
-
-def base_inputs(cfg: "config_lib.PretrainConfig") -> list[str]:
-    """The base checkpoint's sha256 as a stage input (so a changed file is not reused)."""
-    from r2lpl.storage import store
-
-    if not cfg.base_checkpoint:
-        return []
-    if not os.path.isfile(cfg.base_checkpoint):
-        raise ValueError(f"pretrain.base_checkpoint: {cfg.base_checkpoint}: no such file; "
-                         "give the path of a saved checkpoint (planner.pt)")
-    return [store.sha256_file(cfg.base_checkpoint)]
-
-
-def planner_config(preset: str, library):
-    """The preset's PlannerConfig, sized to the library (a small set may give fewer anchors)."""
-    from r2lpl.model import planner
-
-    planner_cfg = planner.PlannerConfig.preset(preset)
-    if planner_cfg.num_anchors != library.size:
-        planner_cfg = dataclasses.replace(planner_cfg, num_anchors=library.size)
-    return planner_cfg
-
-
-def holdout_every(val_fraction: float) -> int:
-    """model.train.split_holdout's ``every`` for a validation fraction (0: a huge period)."""
-    return max(2, int(round(1.0 / val_fraction))) if val_fraction > 0 else 10**9
-
-
-def expert_samples_of(scenario_set, library, cfg: "config_lib.PretrainConfig", perturbed: bool = False):
-    """Expert-state samples of a ScenarioSet with the section's stride and target strategy and the
-    preset's features (what both the pretraining samples and expert-log SFT's are made with);
-    ``perturbed``: with the preset's perturbed copies (model.train.PRESET_PERTURB), as the
-    pretraining's training samples are made."""
-    from r2lpl.model import perturb, samples, targets, train
-
-    return samples.expert_samples(scenario_set, library, planner_config(cfg.preset, library).features,
-                                  targets.TargetConfig(strategy=cfg.target_strategy),
-                                  stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers,
-                                  on_batch=common.progress(len(scenario_set), "scenarios"),
-                                  perturb_cfg=train.preset_perturb_config(cfg.preset) if perturbed
-                                  else perturb.PerturbConfig())
-
-
-def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, anchors_ref: common.ArtifactRef,
-                 cfg: "config_lib.PretrainConfig") -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
-    from r2lpl.model import anchors, train
-
-    st, cat = common.open_store(root)
-
-    def compute(key: str) -> list[common.ArtifactRef]:
-        train_set, val_set = train.split_holdout(scenarios_task.load_set(root, scen), holdout_every(cfg.val_fraction))
-        library = anchors.load_library(st.abspath(anchors_ref.rel_path))
-        out = []
-        for part_name, part_set in (("train", train_set), ("val", val_set)):
-            if not len(part_set):  # a one-scenario set holds nothing out: no validation samples
-                continue
-            part = expert_samples_of(part_set, library, cfg, perturbed=part_name == "train")
-            rel = st.artifact_path(run, ROUND, "pretrain", "samples", shard=part_name, ext="npz")
-            part.save(st.abspath(rel))  # atomic
-            out.append(common.register(cat, run=run, round_=ROUND, stage="samples", shard=part_name, name="samples",
-                                       file=common.file_of(st, rel, len(part)), key=key, fmt="npz"))
-        return out
-
-    res = common.run_stage(root, run=run, round_=ROUND, stage="samples",
-                           section=_section(cfg, "preset", "stride_steps", "val_fraction", "target_strategy"),
-                           inputs=[scen.sha256, anchors_ref.sha256], compute=compute)
-    val = [f for f in res.files if f.rel_path.endswith("/samples-val.npz")]
-    return res.file("/samples-train.npz"), (val[0] if val else None)
-
-
-def make_set_samples(root: str, run: str, round_: int, scen: scenarios_task.ScenarioSetRef,
-                     anchors_ref: common.ArtifactRef, cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
-    """Expert-state samples of a whole scenario set (no hold-out), made as pretraining makes them:
-    ``round=<r>/expert-samples/samples-<set>.npz``. Expert-log SFT (METHOD.md §7) fine-tunes on
-    the benchmark scenarios' expert states: the rounds' own set."""
-    from r2lpl.model import anchors
-
-    st, cat = common.open_store(root)
-
-    def compute(key: str) -> list[common.ArtifactRef]:
-        library = anchors.load_library(st.abspath(anchors_ref.rel_path))
-        part = expert_samples_of(scenarios_task.load_set(root, scen), library, cfg)
-        rel = st.artifact_path(run, round_, "expert-samples", "samples", shard=scen.name, ext="npz")
-        part.save(st.abspath(rel))  # atomic
-        return [common.register(cat, run=run, round_=round_, stage="expert-samples", shard=scen.name,
-                                name="samples", file=common.file_of(st, rel, len(part)), key=key, fmt="npz")]
-
-    res = common.run_stage(root, run=run, round_=round_, stage="expert-samples",
-                           section=_section(cfg, "preset", "stride_steps", "target_strategy"),
-                           inputs=[scen.sha256, anchors_ref.sha256], compute=compute)
-    return res.files[0]
-
-
-def train_config(cfg: "config_lib.PretrainConfig") -> Any:
-    """model.train.TrainConfig from the section: the planner preset's schedule
-    (`train.preset_train_config`, as `r2lpl pretrain --preset`), the section's named fields where
-    given, then ``train:`` passed through (an unknown field there is refused by TrainConfig)."""
-    from r2lpl.model import train
-
-    ours = {"epochs": cfg.epochs, "batch_size": cfg.batch_size, "lr": cfg.learning_rate, "seed": cfg.seed}
-    return train.preset_train_config(cfg.preset, **{**ours, **cfg.train})
-
-
-def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_train: common.ArtifactRef,
-                  samples_val: common.ArtifactRef | None, cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
-    from r2lpl.model import anchors, samples, train
-
-    st, cat = common.open_store(root)
-    log = common.logger()
-
-    def compute(key: str) -> list[common.ArtifactRef]:
-        rel = st.artifact_path(run, ROUND, "train", "checkpoint", ext="pt")
-        if cfg.base_checkpoint:  # the given base, copied in whole (atomic)
-            base_model(cfg)
-            log.info("pretrain: starting from base checkpoint %s", cfg.base_checkpoint)
-            copied = st.write_with(rel, lambda tmp: shutil.copyfile(cfg.base_checkpoint, tmp))
-            return [common.register(cat, run=run, round_=ROUND, stage="train", shard=None, name="checkpoint",
-                                    file=copied, key=key, fmt="pt")]
-        library = anchors.load_library(st.abspath(anchors_ref.rel_path))
-        planner_cfg = planner_config(cfg.preset, library)
-        work = pathlib.Path(st.abspath(rel)).with_name(f".pretrain-{key[:12]}")
-        shutil.rmtree(work, ignore_errors=True)
-        steps = common.progress(0, "steps", label="pretrain training")
-
-        def on_step(info: dict) -> None:
-            steps.total = info["total_steps"]
-            steps.update(info["step"], f"loss {info['loss']:.4f}")
-
-        result = train.pretrain(samples.SampleSet.load(st.abspath(samples_train.rel_path)),
-                                samples.SampleSet.load(st.abspath(samples_val.rel_path)) if samples_val else None,
-                                library, planner_cfg,
-                                train_config(cfg), work,
-                                on_progress=on_step)
-        log.info("pretrain: %d steps, train loss %.4f, %.0f samples/s", result.steps, result.train_loss,
-                 result.samples_per_s)
-        os.replace(result.checkpoint_path, st.abspath(rel))  # same folder tree: an atomic rename
-        shutil.rmtree(work, ignore_errors=True)
-        return [common.register(cat, run=run, round_=ROUND, stage="train", shard=None, name="checkpoint",
-                                file=common.file_of(st, rel), key=key, fmt="pt")]
-
-    res = common.run_stage(root, run=run, round_=ROUND, stage="train",
-                           section=_section(cfg, "preset", "epochs", "batch_size", "learning_rate", "seed", "train",
-                                            "base_checkpoint"),
-                           inputs=[anchors_ref.sha256, samples_train.sha256, *base_inputs(cfg)]
-                           + ([samples_val.sha256] if samples_val else []),
-                           compute=compute)
-    return res.files[0]
-
-
-# ----------------------------------------------------------------------------- Prefect tasks
-
-
-@task(name="anchors", cache_policy=NO_CACHE)
-def anchors_task(root: str, run: str, scen: scenarios_task.ScenarioSetRef,
-                 cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
-    """K-means anchor library of the training set."""
-    return make_anchors(root, run, scen, cfg)
-
-
-@task(name="expert-samples", cache_policy=NO_CACHE)
-def samples_task(root: str, run: str, scen: scenarios_task.ScenarioSetRef, anchors_ref: common.ArtifactRef,
-                 cfg: "config_lib.PretrainConfig") -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
-    """Expert-state samples (train, val)."""
-    return make_samples(root, run, scen, anchors_ref, cfg)
-
-
-@task(name="set-expert-samples", cache_policy=NO_CACHE)
-def set_samples_task(root: str, run: str, round_: int, scen: scenarios_task.ScenarioSetRef,
-                     anchors_ref: common.ArtifactRef, cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
-    """Expert-state samples of the rounds' own scenario set (expert-log SFT)."""
-    return make_set_samples(root, run, round_, scen, anchors_ref, cfg)
-
-
-@task(name="pretrain", cache_policy=NO_CACHE)
-def train_task(root: str, run: str, anchors_ref: common.ArtifactRef, samples_train: common.ArtifactRef,
-               samples_val: common.ArtifactRef | None, cfg: "config_lib.PretrainConfig") -> common.ArtifactRef:
-    """Imitation pretraining → the base checkpoint."""
-    return train_planner(root, run, anchors_ref, samples_train, samples_val, cfg)
+    preset: Annotated[anchors_lib.Preset, configs.field(
+        "planner size and anchor count K (model.planner.PlannerConfig.preset, model.anchors.PRESET_K)")] = "cpu"
+    scenarios: Annotated[scenarios_lib.ScenariosConfig, configs.field("the pretraining scenario set")
+                         ] = scenarios_lib.ScenariosConfig(split="synth-train", num=4)
+    val_fraction: Annotated[float, configs.field("scenarios held out for the validation loss", ge=0.0, lt=1.0)
+                            ] = 0.1
+    stride_steps: Annotated[int, configs.field("expert samples every this many steps", ge=1)] = 5
+    epochs: Annotated[Optional[int], configs.field(
+        "passes over the samples; None: the planner preset's schedule (model.train.PRESET_OVERRIDES)", ge=1)] = None
+    batch_size: Annotated[int, configs.field("samples per optimiser step", ge=1)] = 64
+    learning_rate: Annotated[Optional[float], configs.field("peak learning rate; None: the preset's", gt=0.0)
+                             ] = None
+    # the default and the measurement behind it: model.targets.PRETRAIN_STRATEGY
+    target_strategy: Annotated[targets_lib.Strategy, configs.field(
+        "expert-state targets (METHOD.md §3, model.targets.TargetConfig.strategy)")] = targets_lib.PRETRAIN_STRATEGY
+    seed: Annotated[int, configs.field("seed of the library, initialisation and batches", ge=0)] = 0
+    train: Annotated[dict[str, Any], configs.field("further model.train.TrainConfig fields, passed through")
+                     ] = dataclasses.field(default_factory=dict)
+    # the variants of one experiment share one base
+    base_checkpoint: Annotated[Optional[str], configs.field(
+        "a trained checkpoint to start from instead of pretraining (its anchor library becomes the run's; "
+        "expert samples for the expert mix are still made from `scenarios`)")] = None

@@ -1,6 +1,6 @@
 """Target retrieval at mined rollout states (METHOD.md §5, R² part 2), and the RoaD-style baseline.
 
-For one mined state s^pi_t (`restore_scene`: the rollout's ego state in the logged scene at
+For one mined state s^pi_t (`retrieve_rollout.restore_scene`: the rollout's ego state in the logged scene at
 that step), `retrieve_target` reads as METHOD.md §5's steps:
 
 1. deviation   — `state_deviation` from the log at the same time, `deviation_class`;
@@ -26,24 +26,28 @@ from __future__ import annotations
 import dataclasses
 import enum
 import time
-from typing import Union
+import typing
+from typing import Annotated, ClassVar, Literal, Optional, Union
 
 import numpy as np
+
+from r2lpl import configs
 
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import targets as targets_lib
 from r2lpl.sim import controller as controller_lib
 from r2lpl.sim import maps as maps_lib
-from r2lpl.sim import runner as runner_lib
 from r2lpl.sim import scorer as scorer_lib
 from r2lpl.sim import types
 
-MODES = ("r2", "road")
+Mode = Literal["r2", "road"]
+MODES = typing.get_args(Mode)
 NO_VALID_ANCHOR = "no_valid_anchor"  # every preselected anchor has Q = 0
 NO_EXPERT_FUTURE = "no_expert_future"  # RoaD mode: the log has no future at this step
 LOW_BEST_SCORE = "low_best_score"  # y* <= min_best_score: the code's frame filter
 UNRECOVERABLE_REASONS = (NO_VALID_ANCHOR, NO_EXPERT_FUTURE, LOW_BEST_SCORE)
-CONTROLLERS = ("lqr", "lqr-batch", "none")
+Controller = Literal["lqr-batch", "lqr", "none"]
+CONTROLLERS = typing.get_args(Controller)
 SCORE_HORIZON_STEPS = 40  # 4 s of logged futures at 0.1 s are needed beyond "now"
 _MID_POSE = anchors_lib.ANCHOR_STEPS // 2 - 1  # pose at 2.0 s: the anchor's mid point
 _END_POSE = anchors_lib.ANCHOR_STEPS - 1  # pose at 4.0 s
@@ -57,57 +61,65 @@ class RecoverabilityClass(enum.IntEnum):
     FAR = 2
 
 
-@dataclasses.dataclass(frozen=True)
+@configs.stage_config
 class RetrievalConfig:
     """METHOD.md §5 numbers as defaults; fields marked "ours" are not in METHOD.md."""
+    label: ClassVar[str] = "retrieval"
 
-    mode: str = "r2"  # "r2": retrieved targets | "road": the log re-anchored (RoaD-style SFT)
+    mode: Annotated[Mode, configs.field(
+        "r2: retrieved targets | road: the log re-anchored (RoaD-style SFT, the ablation)")] = "r2"
     # 1. deviation classes (inclusive bounds)
-    near_position_m: float = 1.0
-    near_heading_deg: float = 15.0
-    near_speed_mps: float = 2.0
-    recoverable_position_m: float = 5.0
-    recoverable_heading_deg: float = 45.0
+    near_position_m: Annotated[float, configs.field("[m] near: position deviation at most this ...")] = 1.0
+    near_heading_deg: Annotated[float, configs.field("[deg] ... heading deviation at most this ...")] = 15.0
+    near_speed_mps: Annotated[float, configs.field("[m/s] ... and speed deviation at most this")] = 2.0
+    recoverable_position_m: Annotated[float, configs.field(
+        "[m] recoverable: position deviation at most this ...")] = 5.0
+    recoverable_heading_deg: Annotated[float, configs.field(
+        "[deg] ... and heading deviation at most this; else far")] = 45.0
     # 2. preselection (code): at the anchor's mid (2 s) and end (4 s) points
-    max_candidates: int = 1024
-    route_distance_m: float = 6.0  # [m] to the route's reference path
-    route_heading_deg: float = 60.0  # [deg] against the path's heading
-    drivable_margin_m: float = 0.0  # [m] (ours) mid/end rear axle at most this far outside the drivable area
+    max_candidates: Annotated[int, configs.field(
+        "(code) at most this many preselected anchors are scored", ge=1)] = 1024
+    route_distance_m: Annotated[float, configs.field("[m] mid/end point at most this far from the route's path")] = 6.0
+    route_heading_deg: Annotated[float, configs.field("[deg] mid/end heading within this of the path's")] = 60.0
+    drivable_margin_m: Annotated[float, configs.field(
+        "[m] (ours) mid/end rear axle at most this far outside the drivable area")] = 0.0
     # 3. Q: feasible under the tracker (the method's code, METHOD.md "feasible"): "lqr-batch" (default)
     # fits each anchor once and tracks it, as PDM scores its proposals (tuplan_garage's batch
     # tracker; 8 ms per frame of ~400 anchors against 30 ms, bench/retrieve.py); "lqr" refits the
     # rest of the anchor every step (the devkit's closed-loop tracker); "none" = as planned
-    controller: str = "lqr-batch"
-    scorer: scorer_lib.ScorerConfig = scorer_lib.ScorerConfig()
+    controller: Annotated[Controller, configs.field(
+        "tracker under which Q is scored: lqr-batch | lqr | none (as planned)")] = "lqr-batch"
+    scorer: Annotated[scorer_lib.ScorerConfig, configs.field(
+        "constants of Q (sim.scorer.ScorerConfig)")] = scorer_lib.ScorerConfig()
     # 4. signals (all ours). c^ref = exp(-mean dist / ref_distance_scale_m - mean |dpsi| / ref_heading_scale_rad)
-    ref_distance_scale_m: float = 1.75  # [m] half a lane: e^-1 at a mean half-lane offset
-    ref_heading_scale_rad: float = 0.25  # [rad] (~14 deg)
+    ref_distance_scale_m: Annotated[float, configs.field(
+        "[m] c^ref: half a lane, e^-1 at a mean half-lane offset")] = 1.75
+    ref_heading_scale_rad: Annotated[float, configs.field("[rad] c^ref heading scale (~14 deg)")] = 0.25
     # c^E = exp(-aH dH - aP dP - apsi dpsi - av dv)
-    alpha_shape: float = 0.2  # [1/m] on d_H, the symmetric Hausdorff distance of the positions
-    alpha_progress: float = 1.0  # on d_P = |p_a - p_E| / max(|p_a|, |p_E|, progress_floor_m)
-    alpha_heading: float = 1.0  # [1/rad] on d_psi, the mean absolute heading difference
-    alpha_speed: float = 0.2  # [s/m] on d_v, the mean absolute speed difference
-    progress_floor_m: float = 2.0  # [m] keeps d_P finite for a standing expert and anchor
+    alpha_shape: Annotated[float, configs.field(
+        "[1/m] c^E on d_H, the symmetric Hausdorff distance of the positions")] = 0.2
+    alpha_progress: Annotated[float, configs.field(
+        "c^E on d_P = |p_a - p_E| / max(|p_a|, |p_E|, progress_floor_m)")] = 1.0
+    alpha_heading: Annotated[float, configs.field("[1/rad] c^E on d_psi, the mean absolute heading difference")] = 1.0
+    alpha_speed: Annotated[float, configs.field("[s/m] c^E on d_v, the mean absolute speed difference")] = 0.2
+    progress_floor_m: Annotated[float, configs.field("[m] keeps d_P finite for a standing expert and anchor")] = 2.0
     # 5. class weights (q-bar, c^ref, c^E) and the near-log gate
-    weights_near: tuple[float, float, float] = (0.10, 0.10, 0.80)
-    weights_recoverable: tuple[float, float, float] = (0.65, 0.30, 0.05)
-    weights_far: tuple[float, float, float] = (0.80, 0.20, 0.00)
-    near_gate_margin: float = 0.05  # c^E within this of the best ...
-    near_gate_min: float = 0.75  # ... and at least this stay positive
+    weights_near: Annotated[tuple[float, float, float], configs.field(
+        "(q-bar, c^ref, c^E) weights of a near state")] = (0.10, 0.10, 0.80)
+    weights_recoverable: Annotated[tuple[float, float, float], configs.field(
+        "(q-bar, c^ref, c^E) of a recoverable state")] = (0.65, 0.30, 0.05)
+    weights_far: Annotated[tuple[float, float, float], configs.field(
+        "(q-bar, c^ref, c^E) of a far state")] = (0.80, 0.20, 0.00)
+    near_gate_margin: Annotated[float, configs.field("near-log gate: c^E within this of the best ...")] = 0.05
+    near_gate_min: Annotated[float, configs.field("... and at least this stay positive")] = 0.75
     # 6. stored target
-    top_k: int = 256
-    min_best_score: float | None = 0.15  # drop a frame whose y* <= this (code; METHOD.md §5.6); None: keep all
+    top_k: Annotated[int, configs.field("positive anchors stored per target", ge=1)] = 256
+    min_best_score: Annotated[Optional[float], configs.field(
+        "(code; METHOD.md §5.6) drop a frame whose best score y* <= this; None: keep all")] = 0.15
     # RoaD mode (ours): the pretraining "distance" kernel (model.targets.TargetConfig defaults)
-    road_num_nearest: int = 128
-    road_temperature_m: float = 1.0  # [m] y = exp(-d / T), d the mean position error
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"retrieval mode {self.mode!r}: choose one of {MODES}")
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"retrieval controller {self.controller!r}: choose one of {CONTROLLERS}")
-        if self.max_candidates < 1 or self.top_k < 1 or self.road_num_nearest < 1:
-            raise ValueError("max_candidates, top_k and road_num_nearest must be at least 1")
+    road_num_nearest: Annotated[int, configs.field("(ours) RoaD mode: the nearest anchors kept", ge=1)] = 128
+    road_temperature_m: Annotated[float, configs.field(
+        "[m] (ours) RoaD mode: y = exp(-d / T), d the mean position error")] = 1.0
 
     def class_weights(self, cls: RecoverabilityClass) -> tuple[float, float, float]:
         return {RecoverabilityClass.NEAR: self.weights_near, RecoverabilityClass.RECOVERABLE:
@@ -193,70 +205,6 @@ class Unrecoverable:
 
 
 Outcome = Union[RetrievedTarget, Unrecoverable]
-
-
-# ----------------------------------------------------------------------------- the scene
-
-
-def restore_scene(source: runner_lib.SimBatch | types.Scenario, step: int, ego_state: np.ndarray,
-                  ego_history: types.Trajectory | None = None, row: int = 0,
-                  road_map: maps_lib.RoadMap | None = None, route: maps_lib.ReferencePath | None = None
-                  ) -> SceneState:
-    """The logged scene at ``step`` around the rollout's ego (METHOD.md §5: "restore the scene at
-    the rollout's ego state and history"): objects' logged futures (NR), map, route and the
-    logged expert future. ``source`` is a SimBatch (``row``, aligned ``step``) or a Scenario
-    (its own ``step``; give ``road_map``, the route defaults to the scenario's)."""
-    if isinstance(source, runner_lib.SimBatch):
-        log = source.log.map(lambda a: a[row])  # (N, T)
-        categories = np.asarray(source.categories[row])
-        road_map = source.maps[row]
-        route = source.routes[row] if route is None else route
-        scenario_id, dt = source.scenario_ids[row], source.dt
-        keep = source.light_lanes[row] >= 0
-        light_lanes, light_states = source.light_lanes[row][keep], source.light_states[row][keep]
-    else:
-        if road_map is None:
-            raise ValueError(f"restore_scene(scenario {source.scenario_id!r}): pass its road_map")
-        log, categories = source.tracks, np.asarray(source.categories)
-        route = runner_lib.route_reference_path(source, road_map) if route is None else route
-        scenario_id, dt = source.scenario_id, source.dt
-        lights = sorted(source.traffic_lights.items())
-        light_lanes = np.array([road_map.lane_index[k] for k, _ in lights], np.int64)
-        light_states = np.array([v for _, v in lights], np.int8).reshape(len(lights), log.shape[-1])
-    window = _window(log, step, SCORE_HORIZON_STEPS + 1)  # (N, 41)
-    states_now = np.zeros((len(light_lanes), SCORE_HORIZON_STEPS + 1), np.int8)  # UNKNOWN past the log
-    part = light_states[:, step:step + SCORE_HORIZON_STEPS + 1]
-    states_now[:, :part.shape[1]] = part
-    agents = window.map(lambda a: a[1:])
-    ego = window.map(lambda a: a[0])
-    x, y = controller_lib.center_to_rear_axle(ego.x, ego.y, ego.heading)
-    expert = np.stack([x, y, ego.heading], -1)
-    return SceneState(scenario_id, int(step), np.asarray(ego_state, dtype=np.float64), ego_history, agents,
-                      categories[1:], road_map, route, expert, np.hypot(ego.vx, ego.vy), ego.valid.copy(), dt,
-                      light_lanes, states_now)
-
-
-def _window(tr: types.Trajectory, start: int, length: int) -> types.Trajectory:
-    """Steps start … start+length-1 of (N, T) tracks, invalid (zeros) past the end."""
-    def take(a: np.ndarray) -> np.ndarray:
-        out = np.zeros(a.shape[:-1] + (length,), a.dtype)
-        part = a[..., start:start + length]
-        out[..., :part.shape[-1]] = part
-        return out
-    return tr.map(take)
-
-
-def ego_history_at(ego: types.Trajectory, row: int, step: int, history_steps: int = runner_lib.HISTORY_STEPS
-                   ) -> types.Trajectory:
-    """(1, history_steps + 1) ego box history of a rollout row up to ``step`` (invalid before 0)."""
-    lo = step - history_steps
-    def take(a: np.ndarray) -> np.ndarray:
-        a = a[row]
-        out = np.zeros(a.shape[:-1] + (history_steps + 1,), a.dtype)
-        part = a[..., max(lo, 0):step + 1]
-        out[..., history_steps + 1 - part.shape[-1]:] = part
-        return out
-    return ego.map(take)
 
 
 # ----------------------------------------------------------------------------- 1. deviation
@@ -517,41 +465,3 @@ class _Clock:
             now = time.perf_counter()
             self.timings[name] = self.timings.get(name, 0.0) + now - self.t
             self.t = now
-
-
-# ----------------------------------------------------------------------------- many mined states
-
-
-@dataclasses.dataclass(frozen=True)
-class RetrievalCounts:
-    """Frames in and out of retrieval: every discarded frame is counted with its reason."""
-
-    mined: int
-    retrieved: int
-    unrecoverable: dict[str, int]  # reason key -> frames (every key of UNRECOVERABLE_REASONS)
-    by_class: dict[str, int]  # class name -> retrieved frames
-
-
-def retrieve_mined(result: runner_lib.SimulationResult, rows: np.ndarray, steps: np.ndarray,
-                   library: anchors_lib.AnchorLibrary, cfg: RetrievalConfig = RetrievalConfig(),
-                   timings: dict[str, float] | None = None) -> tuple[list[Outcome], RetrievalCounts]:
-    """`retrieve_target` at mined (row, step) pairs of a simulated batch (e.g. `mine.MinedFrames`'
-    ``row`` / ``step``), one outcome per frame in order, and the counts."""
-    outcomes: list[Outcome] = []
-    for row, step in zip(np.asarray(rows).tolist(), np.asarray(steps).tolist()):
-        scene = restore_scene(result.batch, step, result.ego_states[row, step],
-                              ego_history_at(result.ego, row, step), row=row)
-        outcomes.append(retrieve_target(scene, library, cfg, timings))
-    return outcomes, count_outcomes(outcomes)
-
-
-def count_outcomes(outcomes: list[Outcome]) -> RetrievalCounts:
-    """How many frames were retrieved (per class) and discarded (per reason)."""
-    lost = {reason: 0 for reason in UNRECOVERABLE_REASONS}
-    by_class: dict[str, int] = {c.name.lower(): 0 for c in RecoverabilityClass}
-    for o in outcomes:
-        if isinstance(o, Unrecoverable):
-            lost[o.reason] += 1
-        else:
-            by_class[o.recoverability.name.lower()] += 1
-    return RetrievalCounts(len(outcomes), len(outcomes) - sum(lost.values()), lost, by_class)
