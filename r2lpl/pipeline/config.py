@@ -93,6 +93,9 @@ class RoclConfig:
     splits: Annotated[list[scenarios_lib.ScenariosConfig], configs.field(
         "sets evaluated every round besides the rounds' own set")] = dataclasses.field(default_factory=list)
     expert_planner: Annotated[str, configs.field("the logged expert: the round curve's dashed line")] = "log-replay"
+    reference_planners: Annotated[list[str], configs.field(
+        "other named planners scored beside pi_0 in round 0 (e.g. constant-velocity)")] = dataclasses.field(
+        default_factory=list)
     evaluate_base: Annotated[bool, configs.field(
         "round 1 also evaluates pi_0 and the expert (stored as round 0)")] = True
 
@@ -152,8 +155,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
                       "scenario_types": ["starting_left_turn", "starting_straight_traffic_light_intersection_traversal",
                                          "stopping_with_lead", "high_lateral_acceleration",
                                          "waiting_for_pedestrian_to_cross", "near_multiple_vehicles", "changing_lane"]},
-        "evaluate": {"planners": ["log-replay", "constant-velocity"], "agents": ["log", "idm"], "batch_size": 64,
-                     "shards": 2},
+        "evaluate": {"planners": ["log-replay"], "agents": ["log", "idm"], "batch_size": 64, "shards": 2},
         # the kept cpu base (issue 19: a base competent on the demo's set); pretraining it here
         # would take the hour the demo does not have. The small synth-train set feeds the expert mix.
         "pretrain": {"preset": "cpu", "stride_steps": 10, "base_checkpoint": str(DEMO_BASE),
@@ -162,7 +164,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         "retrieve": {"max_candidates": 256},
         "lpl": {"epochs": 20, "max_steps": 300},
         "runner": {"task_runner": "processes", "workers": 2},
-        "rocl": {"rounds": 3},
+        "rocl": {"rounds": 3, "reference_planners": ["constant-velocity"]},
     },
     # the papers' budgets: hours on a workstation, a cluster with Dask
     "paper": {

@@ -290,7 +290,7 @@ def rocl_round_stages(root: str, run: str, round_: int, cfg: config_lib.RunConfi
         inputs = round_inputs_task(root, run, round_)
     base_eval = []
     if round_ == 1 and cfg.rocl.evaluate_base:  # the curve's round 0: pi_0 and the expert, beside the rollout
-        base_eval = submit_evaluation(root, run, BASE_ROUND, cfg, inputs.checkpoint, (cfg.rocl.expert_planner,))
+        base_eval = submit_evaluation(root, run, BASE_ROUND, cfg, inputs.checkpoint, (cfg.rocl.expert_planner, *cfg.rocl.reference_planners))
 
     rollouts, mined, targets, memory = [], None, [], None
     if not cfg.lpl.expert_only:  # expert-log SFT (METHOD.md §7) learns from the logs alone: no stages 1-3, 5
