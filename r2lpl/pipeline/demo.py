@@ -51,12 +51,11 @@ def round_table(store: pathlib.Path, run: str) -> tuple[Table, list[dict]]:
     cat = catalog_lib.Catalog(store)
     info = report.run_info(cat, run)
     policy = report.policy_scores(cat, run)
-    expert = {(e["split"], e["protocol"]): e["score"] for e in report.expert_scores(cat, run, info.expert)}
-    others = [r["planner"] for r in report.rows(cat, "SELECT DISTINCT planner FROM scores WHERE run = $run AND "
-                                                     "role = 'reference' AND planner <> $expert ORDER BY 1",
-                                                run=run, expert=info.expert)]
-    reference = {name: {(e["split"], e["protocol"]): e["score"] for e in report.expert_scores(cat, run, name)}
-                 for name in others}
+    # the named planners' rows under each split x protocol: the expert first, then the others
+    reference: dict[str, dict] = {info.expert: {}}
+    for r in report.rows(cat, "SELECT planner, split, protocol, avg(score) AS score FROM scores WHERE run = $run "
+                              "AND role = 'reference' GROUP BY ALL ORDER BY ALL", run=run):
+        reference.setdefault(r["planner"], {})[(r["split"], r["protocol"])] = r["score"]
     table = Table(title=f"R²LPL ({info.variant}) · run {run} · score per round (round 0 = the pretrained base)")
     for name in ("split", "protocol", "round", "score", "Δ base") + tuple(h for _, h in report.METRIC_COLUMNS):
         table.add_column(name, justify="left" if name in ("split", "protocol") else "right")
@@ -66,13 +65,10 @@ def round_table(store: pathlib.Path, run: str) -> tuple[Table, list[dict]]:
             out.append({"split": split, "protocol": protocol, **r})
             table.add_row(split, protocol, str(r["round"]), f"{r['score']:.2f}", f"{r['delta']:+.2f}",
                           *[f"{r[h]:.1f}" for _, h in report.METRIC_COLUMNS])
-        if (split, protocol) in expert:
-            table.add_row(split, protocol, "expert", f"{expert[(split, protocol)]:.2f}", "", *[""] * 5,
-                          style="dim")
-        for name, scores in reference.items():  # the preset's other reference planners
+        for name, scores in reference.items():
             if (split, protocol) in scores:
-                table.add_row(split, protocol, name, f"{scores[(split, protocol)]:.2f}", "", *[""] * 5,
-                              style="dim")
+                table.add_row(split, protocol, "expert" if name == info.expert else name,
+                              f"{scores[(split, protocol)]:.2f}", "", *[""] * 5, style="dim")
     return table, out
 
 
