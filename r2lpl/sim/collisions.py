@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from r2lpl.sim import geometry, types
+from r2lpl.sim import contact_kernels, geometry, types
 
 STOPPED_EGO_SPEED_MPS = 0.05  # [m/s] ego at or below: stopped-ego collision
 STOPPED_TRACK_SPEED_MPS = 0.05  # [m/s] object at or below (or a static type): stopped-track
@@ -82,6 +82,11 @@ class EgoBoxes:
         """(B, T) bounding radius [m]."""
         return geometry.bounding_radius(self.length, self.width)
 
+    @functools.cached_property
+    def trig(self) -> tuple[np.ndarray, np.ndarray]:
+        """(B, T) cos and sin of the heading."""
+        return np.cos(self.heading), np.sin(self.heading)
+
 
 @dataclasses.dataclass(frozen=True)
 class ObjectBoxes:
@@ -123,6 +128,11 @@ class ObjectBoxes:
         """(B|1, N) an upper bound of each object's speed over the steps [m/s]."""
         bound = [np.abs(a).max(-1, where=self.valid, initial=0.0) for a in (self.vx, self.vy)]  # valid steps only
         return np.where(self.static, 0.0, np.hypot(*bound))
+
+    @functools.cached_property
+    def trig(self) -> tuple[np.ndarray, np.ndarray]:
+        """(B|1, N, T) cos and sin of the heading."""
+        return np.cos(self.heading), np.sin(self.heading)
 
     @functools.cached_property
     def max_radius(self) -> np.ndarray:
@@ -189,14 +199,17 @@ class Pairs:
         return [getattr(obj, k).reshape(-1)[self.of] for k in names]
 
 
-def candidate_pairs(ego: EgoBoxes, obj: ObjectBoxes, horizon_s: float, swept: bool = False) -> Pairs:
+def candidate_pairs(ego: EgoBoxes, obj: ObjectBoxes, horizon_s: float, swept: bool = False,
+                    compiled: bool = True) -> Pairs:
     """Broad phase over (B, N, T) at valid steps of both, in float32.
 
     Default: centres within (on each axis) the two bounding radii plus what both can travel in
     horizon_s. ``swept``: the box of the relative displacement over [0, horizon_s], with both
     moving along their headings at their speeds (the TTC projection), within the two radii on
     each axis: tighter, and cheap when the objects are shared (B|1 = 1), as for the scorer.
-    Both keep every pair that can touch now or in a TTC projection up to horizon_s.
+    Both keep every pair that can touch now or in a TTC projection up to horizon_s. ``compiled``
+    (swept only): the (B, N, T) passes in one loop (`contact_kernels.swept_broad_phase`, the
+    same float32 arithmetic: the same pairs); False: the array code.
     """
     num_rows, num_steps = ego.x.shape
     num_obj = obj.x.shape[1]
@@ -214,21 +227,30 @@ def candidate_pairs(ego: EgoBoxes, obj: ObjectBoxes, horizon_s: float, swept: bo
         # interval meets [-R, R] iff |2 d + tr| <= 2 R + |tr|, and 2 d + tr splits into an
         # object part and an ego part: 6 passes per axis over (B, N, T).
         f32 = np.float32
-        two_r = (2.0 * (ego.radius + _BROAD_MARGIN_M)).astype(f32)[:, None, :] \
-            + (2.0 * obj.max_radius).astype(f32)[:, :, None]  # (B, N, T)
         travel = np.hypot(obj.vx, obj.vy).astype(f32)  # (B|1, N, T) object travel in the horizon
         travel *= f32(horizon_s) * ~obj.static[..., None]
         heading = obj.heading.astype(f32)
         ego_travel = (np.abs(ego.speed) * horizon_s).astype(f32)
+        parts = []  # per axis: object and ego travel, 2 x position + travel of each
         for pos_o, pos_e, trig in ((obj.x, ego.x, np.cos), (obj.y, ego.y, np.sin)):
             obj_tr = trig(heading)
             obj_tr *= travel
             ego_tr = ego_travel * trig(ego.heading).astype(f32)  # (B, T)
-            tr = np.subtract(obj_tr, ego_tr[:, None])  # (B, N, T)
-            np.abs(tr, out=tr)
-            tr += two_r
-            mid = np.subtract((2.0 * pos_o).astype(f32) + obj_tr, ((2.0 * pos_e).astype(f32) + ego_tr)[:, None])
-            keep &= np.abs(mid, out=mid) <= tr
+            parts.append((obj_tr, ego_tr, (2.0 * pos_o).astype(f32) + obj_tr, (2.0 * pos_e).astype(f32) + ego_tr))
+        ego_two_r, obj_two_r = (2.0 * (ego.radius + _BROAD_MARGIN_M)).astype(f32), (2.0 * obj.max_radius).astype(f32)
+        if compiled:  # the (B, N, T) passes in one loop
+            (otx, etx, opx, epx), (oty, ety, opy, epy) = parts
+            keep = np.empty((num_rows, num_obj, num_steps), bool)
+            contact_kernels.swept_broad_phase(ego.valid, ego_two_r, etx, ety, epx, epy,
+                                              obj.valid, obj_two_r, otx, oty, opx, opy, keep)
+        else:
+            two_r = ego_two_r[:, None, :] + obj_two_r[:, :, None]  # (B, N, T)
+            for obj_tr, ego_tr, obj_pos2, ego_pos2 in parts:
+                tr = np.subtract(obj_tr, ego_tr[:, None])  # (B, N, T)
+                np.abs(tr, out=tr)
+                tr += two_r
+                mid = np.subtract(obj_pos2, ego_pos2[:, None])
+                keep &= np.abs(mid, out=mid) <= tr
     flat = np.flatnonzero(keep)  # sorted by (b, n, t)
     per_row = num_obj * num_steps
     ef = (flat // per_row) * num_steps + flat % num_steps
@@ -268,22 +290,32 @@ def classify_collisions(p: Pairs, ego_speed, ego_heading, ego_length, ego_width,
 
 
 def find_collisions(ego: EgoBoxes, obj: ObjectBoxes, context: LaneContext,
-                    pairs: Pairs | None = None) -> Collisions:
+                    pairs: Pairs | None = None, compiled: bool = True) -> Collisions:
     """Every ego-object box intersection; each object counts once, at its first contact.
 
     METRICS.md no_ego_at_fault_collisions. At fault: active-front, stopped-track, and
     active-lateral while the ego is in multiple lanes or off the lanes. ``pairs`` from
-    `candidate_pairs` with any horizon (reused from TTC), computed here when None.
+    `candidate_pairs` with any horizon (reused from TTC), computed here when None. ``compiled``:
+    the circle and box tests in one loop (`contact_kernels.boxes_in_contact`, the same
+    arithmetic: the same contacts); False: the array code.
     """
     pairs = pairs if pairs is not None else candidate_pairs(ego, obj, 0.0)
     num_rows, num_steps = ego.x.shape
     num_obj = obj.x.shape[1]
-    radius = ego.radius.reshape(-1)[pairs.ef] + obj.max_radius.reshape(-1)[pairs.on]
-    near = pairs.select(np.flatnonzero(geometry.circles_overlap(pairs.dx, pairs.dy, radius)))
-    eh, el, ew = near.ego(ego, "heading", "length", "width")
-    oh, ol, ow = near.obj(obj, "heading", "length", "width")
-    contact = near.select(np.flatnonzero(geometry.boxes_overlap(0.0, 0.0, eh, el, ew,
-                                                                near.dx, near.dy, oh, ol, ow)))
+    if compiled:
+        inside = np.empty(len(pairs.ef), bool)
+        contact_kernels.boxes_in_contact(pairs.ef, pairs.of, pairs.on, pairs.dx, pairs.dy, *_flat(ego, "radius"),
+                                         *(a.reshape(-1) for a in ego.trig), *_flat(ego, "length", "width"),
+                                         *_flat(obj, "max_radius"), *(a.reshape(-1) for a in obj.trig),
+                                         *_flat(obj, "length", "width"), geometry.TOUCH_TOL_M, inside)
+        contact = pairs.select(np.flatnonzero(inside))
+    else:
+        radius = ego.radius.reshape(-1)[pairs.ef] + obj.max_radius.reshape(-1)[pairs.on]
+        near = pairs.select(np.flatnonzero(geometry.circles_overlap(pairs.dx, pairs.dy, radius)))
+        eh, el, ew = near.ego(ego, "heading", "length", "width")
+        oh, ol, ow = near.obj(obj, "heading", "length", "width")
+        contact = near.select(np.flatnonzero(geometry.boxes_overlap(0.0, 0.0, eh, el, ew,
+                                                                    near.dx, near.dy, oh, ol, ow)))
     overlap = np.zeros(num_rows * num_steps, dtype=bool)
     overlap[contact.ef] = True
     _, first = np.unique(contact.flat // num_steps, return_index=True)  # per (b, n); sorted: min t
@@ -326,7 +358,8 @@ def step_collision_signals(col: Collisions, shape: tuple[int, int]) -> tuple[np.
 
 
 def time_to_collision(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context: LaneContext,
-                      pairs: Pairs | None = None, horizon_s: float = TTC_HORIZON_S) -> np.ndarray:
+                      pairs: Pairs | None = None, horizon_s: float = TTC_HORIZON_S, compiled: bool = True
+                      ) -> np.ndarray:
     """(B, T) minimal TTC [s] per step (METRICS.md time_to_collision_within_bound).
 
     The ego box moves along its heading at its speed, objects along theirs at their speed, over
@@ -337,12 +370,16 @@ def time_to_collision(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context:
     at a step with a new at-fault collision, infinite when the ego speed is <= 0.005 m/s, when
     nothing is relevant, and on invalid steps. A shorter ``horizon_s`` (at least 0.95 s, as the
     scorer uses) projects no further: the score is the same, TTCs beyond it read infinite.
+    ``compiled``: steps 1-3 per pair in one loop (`contact_kernels.ttc_hits`, the same
+    arithmetic: the same TTCs); False: the array code.
     """
     num_rows, num_steps = ego.x.shape
     ttc = np.full((num_rows, num_steps), np.inf)
     horizon_s = TTC_STEP_S * min(TTC_NUM_STEPS, int(np.floor(horizon_s / TTC_STEP_S + 1e-6)))
     pairs = pairs if pairs is not None else candidate_pairs(ego, obj, horizon_s)
     at_fault_step, _ = step_collision_signals(col, (num_rows, num_steps))
+    if compiled:
+        return _compiled_ttc(ego, obj, col, context, pairs, horizon_s, ttc, at_fault_step)
     keep = np.abs(ego.speed.reshape(-1)[pairs.ef]) > TTC_STOPPED_SPEED_MPS
     keep &= ~at_fault_step.reshape(-1)[pairs.ef]
     keep &= pairs.t < col.first_contact.reshape(-1)[pairs.flat // num_steps]
@@ -381,6 +418,35 @@ def time_to_collision(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context:
     np.minimum.at(ttc.reshape(-1), p.ef[hit], k[hit] * TTC_STEP_S)
     ttc[at_fault_step] = 0.0
     return ttc
+
+
+def _compiled_ttc(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context: LaneContext, pairs: Pairs,
+                  horizon_s: float, ttc: np.ndarray, at_fault_step: np.ndarray) -> np.ndarray:
+    """`time_to_collision` with steps 1-3 and the ahead test in `contact_kernels.ttc_hits`; the
+    map context for the hits beside the ego, and the minimum per step, as the array code."""
+    num = len(pairs.ef)
+    index, value, ahead = np.empty(num, np.int64), np.empty(num), np.empty(num, bool)
+    obj_speed = np.where(obj.static[..., None], 0.0, np.hypot(obj.vx, obj.vy)).reshape(-1)
+    count = contact_kernels.ttc_hits(
+        pairs.ef, pairs.of, pairs.on, pairs.flat, pairs.dx, pairs.dy, pairs.num_steps, *_flat(ego, "speed"),
+        *(a.reshape(-1) for a in ego.trig), *_flat(ego, "radius", "length", "width"), at_fault_step.reshape(-1),
+        col.first_contact.reshape(-1), obj_speed, *(a.reshape(-1) for a in obj.trig),
+        *_flat(obj, "max_radius", "length", "width"), types.EGO.rear_axle_to_center_m, np.cos(BEHIND_ANGLE_RAD),
+        np.cos(AHEAD_ANGLE_RAD), TTC_STOPPED_SPEED_MPS, TTC_STEP_S, horizon_s, 2.0 * TTC_HORIZON_S,
+        geometry.TOUCH_TOL_M, index, value, ahead)
+    p, value, ahead = pairs.select(index[:count]), value[:count], ahead[:count]
+    hit = ahead.copy()
+    side = np.flatnonzero(~ahead)
+    if len(side):
+        off_lanes, in_junction = context(p.b[side], p.t[side])
+        hit[side] = off_lanes | in_junction
+    np.minimum.at(ttc.reshape(-1), p.ef[hit], value[hit])
+    ttc[at_fault_step] = 0.0
+    return ttc
+
+
+def _flat(boxes: EgoBoxes | ObjectBoxes, *names: str) -> list[np.ndarray]:
+    return [getattr(boxes, k).reshape(-1) for k in names]
 
 
 def ttc_within_bound(ttc: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ wrap_angle = types.wrap_angle
 
 # Corner order of `box_corners` (front-left, front-right, rear-right, rear-left).
 CORNER_SIGNS = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])  # (4, [along, across])
-_TOUCH_TOL_M = 1e-9  # [m] slack so that exactly touching boxes count as overlapping
+TOUCH_TOL_M = 1e-9  # [m] slack so that exactly touching boxes count as overlapping
 
 
 # ------------------------------------------------------------------ polylines
@@ -110,7 +110,7 @@ def boxes_overlap(ax, ay, ah, al, aw, bx, by, bh, bl, bw) -> np.ndarray:
     cos_rel = np.abs(ca * cb + sa * sb)  # |u_a . u_b| = |v_a . v_b|
     sin_rel = np.abs(sa * cb - ca * sb)  # |u_a . v_b| = |v_a . u_b|
     hla, hwa, hlb, hwb = 0.5 * np.asarray(al), 0.5 * np.asarray(aw), 0.5 * np.asarray(bl), 0.5 * np.asarray(bw)
-    tol = _TOUCH_TOL_M
+    tol = TOUCH_TOL_M
     ok = np.abs(dx * ca + dy * sa) <= hla + hlb * cos_rel + hwb * sin_rel + tol  # a's length axis
     ok &= np.abs(-dx * sa + dy * ca) <= hwa + hlb * sin_rel + hwb * cos_rel + tol  # a's width axis
     ok &= np.abs(dx * cb + dy * sb) <= hlb + hla * cos_rel + hwa * sin_rel + tol  # b's length axis
@@ -127,7 +127,7 @@ def segment_intersects_box(p0x, p0y, p1x, p1y, bx, by, bh, bl, bw) -> np.ndarray
     a0, c0 = ux0 * cb + uy0 * sb, -ux0 * sb + uy0 * cb
     a1, c1 = ux1 * cb + uy1 * sb, -ux1 * sb + uy1 * cb
     hl, hw = 0.5 * np.asarray(bl), 0.5 * np.asarray(bw)
-    tol = _TOUCH_TOL_M
+    tol = TOUCH_TOL_M
     ok = (np.minimum(a0, a1) <= hl + tol) & (np.maximum(a0, a1) >= -hl - tol)
     ok &= (np.minimum(c0, c1) <= hw + tol) & (np.maximum(c0, c1) >= -hw - tol)
     # segment normal (not normalised: both sides scale alike)
@@ -169,7 +169,7 @@ def first_overlap_time(dx, dy, vx, vy, ah, al, aw, bh, bl, bw, t_min, t_max):
                            (-sb, cb, hwb + hla * sin_rel + hwa * cos_rel)):
         p0 = dx * ux + dy * uy  # projected offset at time 0
         v = vx * ux + vy * uy  # and its rate
-        extent = extent + _TOUCH_TOL_M
+        extent = extent + TOUCH_TOL_M
         with np.errstate(divide="ignore", invalid="ignore"):
             t1, t2 = (-extent - p0) / v, (extent - p0) / v
         still = np.abs(v) < 1e-12
