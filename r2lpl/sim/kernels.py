@@ -10,7 +10,8 @@ No fast-math: numba does not fuse multiply-adds or reorder without it.
 - `newton_point`: projection of one point on a resampled path (`paths.BatchedPaths.project`);
 - `corridor_leaders`: the leader-on-corridor search of `paths.corridor_leaders`, steps 1-4;
 - `lane_hits`, `best_hits`: point-in-lane queries of `maps.MetricLaneGrid.hits` and `LaneHits.best`;
-- `unsafe_following_m`: the lead search of `scorer.following_penalty`.
+- `unsafe_following_m`: the lead search of `scorer.following_penalty`;
+- `hausdorff_distances`: the shape term d_H of `tasks.retrieve.expert_consistency`.
 """
 
 from __future__ import annotations
@@ -507,3 +508,28 @@ def nearest_path_points(px, py, cell_start, cell_points, ox, oy, cell, nx, ny, x
                 break
             r += 1
         out[q] = best_i
+
+
+@numba.njit(**_JIT)
+def hausdorff_distances(paths, ref, out):
+    """Symmetric Hausdorff distance [m] of each path's points (C, V, >= 2) to the reference points
+    (V', >= 2), x and y: the larger of the two directed distances, the Euclidean norm of the
+    difference as np.linalg.norm writes it (sqrt of dx^2 + dy^2; sqrt taken once per path, after
+    the extrema: it is monotone, so the same bits). NaN propagates as np.min / np.max do. Fills out (C,)."""
+    num, npts, nref = paths.shape[0], paths.shape[1], ref.shape[0]
+    to_path = np.empty(nref)  # per reference point, the nearest squared distance to this path
+    for c in range(num):
+        to_path[:] = np.inf
+        worst = -np.inf  # directed path -> reference
+        for i in range(npts):
+            nearest = np.inf
+            for j in range(nref):
+                dx, dy = paths[c, i, 0] - ref[j, 0], paths[c, i, 1] - ref[j, 1]
+                d2 = dx * dx + dy * dy
+                nearest = np.minimum(nearest, d2)
+                to_path[j] = np.minimum(to_path[j], d2)
+            worst = np.maximum(worst, nearest)
+        back = -np.inf  # directed reference -> path
+        for j in range(nref):
+            back = np.maximum(back, to_path[j])
+        out[c] = np.maximum(np.sqrt(worst), np.sqrt(back))

@@ -36,6 +36,7 @@ from r2lpl import configs
 from r2lpl.model import anchors as anchors_lib
 from r2lpl.model import targets as targets_lib
 from r2lpl.sim import controller as controller_lib
+from r2lpl.sim import kernels as sim_kernels
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import scorer as scorer_lib
 from r2lpl.sim import types
@@ -333,8 +334,8 @@ def expert_consistency(anchors_map_frame: np.ndarray, ego_state: np.ndarray, exp
         return zero, {"shape_m": zero + np.inf, "progress": zero + np.inf, "heading_rad": zero + np.inf,
                       "speed_mps": zero + np.inf}
     a, e = anchors[:, keep], np.asarray(expert_poses, dtype=np.float64)[keep]
-    diff = np.linalg.norm(a[:, :, None, :2] - e[None, None, :, :2], axis=-1)  # (C, V, V)
-    d_shape = np.maximum(diff.min(2).max(1), diff.min(1).max(1))
+    d_shape = np.empty(num)
+    sim_kernels.hausdorff_distances(np.ascontiguousarray(a), np.ascontiguousarray(e), d_shape)  # over (C, V, V)
     last = keep[-1]
     pts = np.concatenate([anchors[:, last, :2], [ego_state[:2], expert_now[:2], expert_poses[last, :2]]])
     s, _, _ = route.project(pts)

@@ -8,6 +8,7 @@ import pytest
 import scenes
 from r2lpl.model import anchors, targets
 from r2lpl.sim import controller, maps, registry, runner, types
+from r2lpl.sim import kernels as sim_kernels
 from r2lpl.storage import schemas
 from r2lpl.tasks import retrieve, retrieve_rollout
 
@@ -144,6 +145,22 @@ def test_expert_consistency_is_one_on_the_log_and_decays_with_each_term(road) ->
     # no logged future: no consistency
     c0, _ = retrieve.expert_consistency(cand, ego, log, np.zeros(20, bool), ego[:3], route)
     assert (c0 == 0).all()
+
+
+def test_compiled_shape_term_equals_the_array_hausdorff_to_the_bit() -> None:
+    """sim.kernels.hausdorff_distances (c^E's d_H) against the array code it replaced, on random
+    anchors and expert futures, NaN included."""
+    rng = np.random.default_rng(0)
+    for num_valid in (1, 7, 20):
+        paths = rng.normal(0.0, 10.0, (50, num_valid, 3))
+        ref = rng.normal(0.0, 10.0, (num_valid, 3))
+        paths[3, 0, 1] = np.nan
+        diff = np.linalg.norm(paths[:, :, None, :2] - ref[None, None, :, :2], axis=-1)  # (C, V, V)
+        expected = np.maximum(diff.min(2).max(1), diff.min(1).max(1))
+        out = np.empty(len(paths))
+        sim_kernels.hausdorff_distances(paths, ref, out)
+        assert out.tobytes() == expected.tobytes()
+        assert np.isnan(out[3]) and np.isfinite(np.delete(out, 3)).all()
 
 
 def test_target_scores_use_the_class_weights_and_the_near_log_gate() -> None:
