@@ -27,6 +27,10 @@ SPEED_SCALE_MPS = 10.0  # [m/s] velocities and speed limits likewise
 SIZE_SCALE_M = 5.0  # [m] box sizes
 ANCHOR_POS_SCALE_M = 64.0  # [m] anchor x, y before the Fourier features (4 s at 16 m/s)
 NUM_MODALITIES = 4  # ego, agent, lane, static: a learned embedding tells the tokens apart
+# Anchor-query rows (B x K) per decoder pass without autograd: the (rows, mlp_ratio D) MLP
+# activations of 8192 rows stay in cache (cpu preset, 64 scenes x 1024 anchors, one core:
+# 230 -> 175 ms thread CPU against one 65536-row pass; bench/planner.py)
+INFERENCE_QUERY_ROWS = 8192
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,11 +115,19 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.dropout(self.proj(F.gelu(self.fc(x))))
 
+    def residual(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """x + MLP(h), the residual added inside the output matmul (one pass fewer over x)."""
+        if self.proj.bias is not None or (self.training and self.dropout.p > 0.0):
+            return x + self(h)
+        g = F.gelu(self.fc(h))
+        return torch.addmm(x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1]), self.proj.weight.t()).view(x.shape)
 
-def masked_max(x: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
-    """Max over ``dim`` of the entries where mask is True; 0 where none is (padded rows)."""
+
+def masked_max(x: torch.Tensor, mask: torch.Tensor, dim: int, in_place: bool = False) -> torch.Tensor:
+    """Max over ``dim`` of the entries where mask is True; 0 where none is (padded rows).
+    ``in_place``: x's masked entries are overwritten (one copy of x fewer)."""
     neg = torch.finfo(x.dtype).min
-    out = x.masked_fill(~mask.unsqueeze(-1), neg).amax(dim)
+    out = (x.masked_fill_ if in_place else x.masked_fill)(~mask.unsqueeze(-1), neg).amax(dim)
     return out.masked_fill(~mask.any(dim).unsqueeze(-1), 0.0)
 
 
@@ -130,7 +142,8 @@ class PointNet(nn.Module):
 
     def forward(self, points: torch.Tensor, mask: torch.Tensor, attrs: torch.Tensor) -> torch.Tensor:
         # points (B, S, P, F), mask (B, S, P), attrs (B, S, A)
-        h = masked_max(self.point(points), mask, dim=2)  # (B, S, D)
+        # without autograd the fresh point activations are masked in place
+        h = masked_max(self.point(points), mask, dim=2, in_place=not torch.is_grad_enabled())  # (B, S, D)
         return self.out(torch.cat([h, attrs], -1))  # (B, S, D)
 
 
@@ -153,7 +166,7 @@ class SelfAttentionBlock(nn.Module):
         q, k, v = (t.view(b, n, self.heads, d // self.heads).transpose(1, 2) for t in (q, k, v))  # (B, h, N, hd)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask[:, None, None, :])
         x = x + self.proj(y.transpose(1, 2).reshape(b, n, d))  # (B, N, D)
-        return x + self.mlp(self.ln_2(x))
+        return self.mlp.residual(x, self.ln_2(x))
 
 
 class CrossAttentionBlock(nn.Module):
@@ -189,8 +202,8 @@ class CrossAttentionBlock(nn.Module):
         # the fused kernel: a separate softmax over (B, h, K, N) scores costs more than all matmuls
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)  # (B, h, K, hd)
         y = y.transpose(1, 2).reshape(b, q.shape[2], d)  # (B, K, D)
-        x = x + self.proj(y)  # (B, K, D), a shared x broadcasts here
-        return x + self.mlp(self.ln_2(x))
+        x = self.proj(y).add_(x)  # (B, K, D), a shared x broadcasts here
+        return self.mlp.residual(x, self.ln_2(x))
 
 
 def fourier_features(x: torch.Tensor, bands: int) -> torch.Tensor:
@@ -279,7 +292,20 @@ class AnchorPlanner(nn.Module):
         return motion, mask, dyn
 
     def encode_scene(self, f: features_lib.SceneFeatures) -> tuple[torch.Tensor, torch.Tensor]:
-        """Scene tokens (B, N, D) after the encoder and their validity (B, N)."""
+        """Scene tokens (B, N, D) after the encoder and their validity (B, N).
+
+        Without autograd the encoder reads only the valid tokens (`valid_tokens_first`: N is then
+        the batch's largest valid count): an invalid token is masked as a key everywhere, so no
+        valid token and no logit depends on it."""
+        x, valid = self.scene_tokens(f)
+        if not torch.is_grad_enabled():
+            x, valid = valid_tokens_first(x, valid)
+        for block in self.encoder:
+            x = block(x, valid)
+        return self.ln_memory(x), valid
+
+    def scene_tokens(self, f: features_lib.SceneFeatures) -> tuple[torch.Tensor, torch.Tensor]:
+        """The per-modality tokens (B, N, D) before the encoder and their validity (B, N)."""
         motion, mask, dyn = self.ego_inputs(f)
         dyn = dyn / dyn.new_tensor([SPEED_SCALE_MPS, SPEED_SCALE_MPS, 1.0])
         ego = self.ego_enc(self._motion_points(motion)[:, None], mask[:, None], dyn[:, None])  # (B, 1, D)
@@ -298,9 +324,7 @@ class AnchorPlanner(nn.Module):
         x = torch.cat([p + self.modality.weight[i] for i, p in enumerate(parts)], 1)  # (B, N, D)
         valid = torch.cat([torch.ones_like(f.ego_history_mask[:, :1]), f.agent_valid, f.lane_valid,
                            f.static_valid], 1)  # (B, N); the ego token is always there
-        for block in self.encoder:
-            x = block(x, valid)
-        return self.ln_memory(x), valid
+        return x, valid
 
     # -- 3. anchors ------------------------------------------------------------------------
     def anchor_embeddings(self) -> torch.Tensor:
@@ -320,9 +344,15 @@ class AnchorPlanner(nn.Module):
 
     def forward(self, feats: features_lib.SceneFeatures, candidates: torch.Tensor | None = None
                 ) -> torch.Tensor:
-        """Logits (B, K) over all anchors, or (B, C) for anchor ids ``candidates`` (B, C)."""
+        """Logits (B, K) over all anchors, or (B, C) for anchor ids ``candidates`` (B, C).
+
+        Without autograd (inference) the scene is only its valid tokens (`encode_scene`) and the
+        decoder passes at most INFERENCE_QUERY_ROWS query rows at a time: the same logits up to
+        float rounding (tests/model/test_planner.py), sooner.
+        """
         memory, valid = self.encode_scene(feats)  # (B, N, D), (B, N)
         b = memory.shape[0]
+        rows = self.cfg.query_chunk if torch.is_grad_enabled() else min(self.cfg.query_chunk, INFERENCE_QUERY_ROWS)
         key_mask = valid[:, None, None, :]  # (B, 1, 1, N)
         kv = [block.scene_kv(memory) for block in self.decoder]  # per layer (B, h, N, hd) x 2
         emb = self.anchor_embeddings()  # (K, D)
@@ -331,8 +361,16 @@ class AnchorPlanner(nn.Module):
         else:
             queries, n = emb[candidates], candidates.shape[1]  # (B, C, D)
         # Anchors never attend to each other, so query chunks are exact: they only bound memory.
-        step = max(1, self.cfg.query_chunk // b)
+        step = max(1, rows // b)
         if n <= step:
             return self._decode(queries, kv, key_mask)
         chunks = [self._decode(queries[..., i:i + step, :], kv, key_mask) for i in range(0, n, step)]
         return torch.cat(chunks, 1)  # (B, K) or (B, C)
+
+
+def valid_tokens_first(memory: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scene tokens (B, N, D) and validity (B, N) reordered valid first (stable) and cut to the
+    largest valid count of the batch. Attention does not depend on the keys' order and a masked key
+    weighs exactly 0, so the decoder reads the same scene from fewer keys."""
+    order = torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)[:, :int(valid.sum(1).max())]  # (B, N')
+    return memory.gather(1, order[..., None].expand(-1, -1, memory.shape[-1])), valid.gather(1, order)

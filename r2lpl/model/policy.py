@@ -88,7 +88,7 @@ class AnchorPolicy:
         # 2. score every anchor
         was_training = self.model.training
         self.model.eval()
-        with torch.no_grad():
+        with torch.inference_mode():  # the planner's inference path (AnchorPlanner.forward)
             logits = self.model(feats.to_torch(device)).float()  # (B, K)
         if was_training:
             self.model.train()

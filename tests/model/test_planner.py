@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 
 import numpy as np
 import pytest
 import torch
 
-from r2lpl.model import anchors, features, planner
+from r2lpl.model import anchors, checkpoint, features, planner
 
 import test_features as tf
 
 TINY = planner.PlannerConfig.preset("tiny")
+KEPT_BASE = pathlib.Path(planner.__file__).parents[1] / "pipeline" / "bases" / "cpu-base.pt"
 
 
 def tiny_library(k: int = TINY.num_anchors, seed: int = 0) -> anchors.AnchorLibrary:
@@ -84,6 +86,42 @@ def test_masked_entries_do_not_matter(feats) -> None:
     noisy = features.SceneFeatures.from_numpy_dict(noisy)
     with torch.no_grad():
         torch.testing.assert_close(m(noisy.to_torch()), m(feats.to_torch()), rtol=0, atol=1e-5)
+
+
+def test_valid_tokens_first_keeps_the_valid_tokens_in_order_and_cuts_the_padding() -> None:
+    memory = torch.arange(2 * 5, dtype=torch.float32).view(2, 5, 1).expand(2, 5, 3)
+    valid = torch.tensor([[True, False, True, False, False], [False, True, True, True, False]])
+    out, out_valid = planner.valid_tokens_first(memory, valid)
+    assert out_valid.tolist() == [[True, True, False], [True, True, True]]
+    assert out[..., 0].tolist() == [[0.0, 2.0, 1.0], [6.0, 7.0, 8.0]]
+
+
+@pytest.mark.parametrize("which", ["kept-cpu-base", "random-tiny"])
+def test_inference_logits_equal_the_autograd_path_and_pick_the_same_anchors(which) -> None:
+    """Without autograd the planner drops invalid tokens and decodes in cache-sized chunks; its
+    logits match the autograd path (every token, one pass) within 1e-5, on the kept base and on a
+    random planner, with noisy inputs, and the argmax picks are the same."""
+    if which == "kept-cpu-base":
+        m, _, _ = checkpoint.load_checkpoint(KEPT_BASE)
+    else:
+        m = tiny_model(3)
+    m.eval()
+    f = scene_features(m.cfg, n=4).to_numpy_dict()
+    rng = np.random.default_rng(1)
+    for key in ("agents", "lanes", "static", "ego_history"):
+        f[key] = f[key] + rng.normal(0.0, 0.5, f[key].shape).astype(np.float32)
+    f = features.SceneFeatures.from_numpy_dict(f).to_torch()
+    cand = torch.randint(0, m.cfg.num_anchors, (4, 50), generator=torch.Generator().manual_seed(0))
+    with torch.enable_grad():
+        ref, ref_cand = m(f).detach(), m(f, cand).detach()
+    with torch.inference_mode():
+        fast, fast_cand = m(f), m(f, cand)
+        _, compact_valid = m.encode_scene(f)
+    full_tokens = 1 + m.cfg.features.max_agents + m.cfg.features.max_lanes + m.cfg.features.max_static
+    assert compact_valid.shape[1] < full_tokens  # the scenes leave slots empty: tokens were dropped
+    torch.testing.assert_close(fast, ref, rtol=0, atol=1e-5)
+    torch.testing.assert_close(fast_cand, ref_cand, rtol=0, atol=1e-5)
+    assert torch.equal(fast.argmax(1), ref.argmax(1))
 
 
 def test_backward_on_candidates(feats) -> None:
