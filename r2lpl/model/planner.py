@@ -255,6 +255,7 @@ class AnchorPlanner(nn.Module):
         self.ln_f = nn.LayerNorm(d, bias=cfg.bias)
         self.head = nn.Linear(d, 1)
         self.apply(self._init_weights)
+        self._anchor_cache: tuple | None = None  # (key, (K, D) embeddings) for inference
 
     @staticmethod
     def _init_weights(m: nn.Module) -> None:
@@ -328,7 +329,20 @@ class AnchorPlanner(nn.Module):
 
     # -- 3. anchors ------------------------------------------------------------------------
     def anchor_embeddings(self) -> torch.Tensor:
-        """(K, D) embedding of every anchor: scene-independent, computed once per forward."""
+        """(K, D) embedding of every anchor: scene-independent, computed once per forward; without
+        autograd kept from the last forward while the anchors and the embedding's parameters are
+        the same tensors at the same version (an optimiser step or a loaded state bumps it)."""
+        if torch.is_grad_enabled():
+            return self._embed_anchors()
+        tensors = (self.anchor_poses, *self.anchor_mlp.parameters())
+        if any(t.is_inference() for t in tensors):  # no version counter to key on
+            return self._embed_anchors()
+        key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
+        if self._anchor_cache is None or self._anchor_cache[0] != key:
+            self._anchor_cache = (key, self._embed_anchors())
+        return self._anchor_cache[1]
+
+    def _embed_anchors(self) -> torch.Tensor:
         p = self.anchor_poses / self.anchor_poses.new_tensor([ANCHOR_POS_SCALE_M, ANCHOR_POS_SCALE_M, math.pi])
         return self.anchor_mlp(fourier_features(p.flatten(1), self.cfg.fourier_bands))  # (K, D)
 

@@ -124,6 +124,19 @@ def test_inference_logits_equal_the_autograd_path_and_pick_the_same_anchors(whic
     assert torch.equal(fast.argmax(1), ref.argmax(1))
 
 
+def test_kept_anchor_embeddings_follow_a_parameter_update(feats) -> None:
+    m = tiny_model(2)
+    f = feats.to_torch()
+    with torch.no_grad():
+        before = m(f)
+        m.anchor_mlp.fc.weight.mul_(1.5)  # in place, as an optimiser step
+        after = m(f)
+    with torch.enable_grad():
+        ref = m(f).detach()
+    assert not torch.allclose(before, after, atol=1e-3)
+    torch.testing.assert_close(after, ref, rtol=0, atol=1e-5)
+
+
 def test_backward_on_candidates(feats) -> None:
     m = tiny_model().train()
     cand = torch.arange(8).repeat(3, 1)
