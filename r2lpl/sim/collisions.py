@@ -358,8 +358,8 @@ def step_collision_signals(col: Collisions, shape: tuple[int, int]) -> tuple[np.
 
 
 def time_to_collision(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context: LaneContext,
-                      pairs: Pairs | None = None, horizon_s: float = TTC_HORIZON_S, compiled: bool = True
-                      ) -> np.ndarray:
+                      pairs: Pairs | None = None, horizon_s: float = TTC_HORIZON_S, compiled: bool = True,
+                      bound_s: float | None = None) -> np.ndarray:
     """(B, T) minimal TTC [s] per step (METRICS.md time_to_collision_within_bound).
 
     The ego box moves along its heading at its speed, objects along theirs at their speed, over
@@ -371,7 +371,10 @@ def time_to_collision(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context:
     nothing is relevant, and on invalid steps. A shorter ``horizon_s`` (at least 0.95 s, as the
     scorer uses) projects no further: the score is the same, TTCs beyond it read infinite.
     ``compiled``: steps 1-3 per pair in one loop (`contact_kernels.ttc_hits`, the same
-    arithmetic: the same TTCs); False: the array code.
+    arithmetic: the same TTCs); False: the array code. With ``bound_s`` (the scorer's 0.95 s) only
+    the verdict `ttc_within_bound` at that bound is kept exact: rows that fail it already (a new
+    at-fault collision, or a hit ahead at or below it) skip the map context of their hits beside
+    the ego, so their TTC may read larger at some steps.
     """
     num_rows, num_steps = ego.x.shape
     ttc = np.full((num_rows, num_steps), np.inf)
@@ -379,7 +382,7 @@ def time_to_collision(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context:
     pairs = pairs if pairs is not None else candidate_pairs(ego, obj, horizon_s)
     at_fault_step, _ = step_collision_signals(col, (num_rows, num_steps))
     if compiled:
-        return _compiled_ttc(ego, obj, col, context, pairs, horizon_s, ttc, at_fault_step)
+        return _compiled_ttc(ego, obj, col, context, pairs, horizon_s, ttc, at_fault_step, bound_s)
     keep = np.abs(ego.speed.reshape(-1)[pairs.ef]) > TTC_STOPPED_SPEED_MPS
     keep &= ~at_fault_step.reshape(-1)[pairs.ef]
     keep &= pairs.t < col.first_contact.reshape(-1)[pairs.flat // num_steps]
@@ -410,20 +413,35 @@ def time_to_collision(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context:
     # 4. relevance of the hits: ahead (< 30 deg), or beside while the ego is off one lane or in
     #    an intersection (the map context is asked only here, for the few that matter)
     ahead = along > np.cos(AHEAD_ANGLE_RAD) * dist  # devkit: angle < 30 deg (a NaN angle is neither)
-    side = np.flatnonzero(hit & ~ahead)
-    hit &= ahead
+    hits = np.flatnonzero(hit)
+    return _relevant_hits(ttc, p.select(hits), k[hits] * TTC_STEP_S, ahead[hits], context, at_fault_step, bound_s)
+
+
+def _relevant_hits(ttc: np.ndarray, p: Pairs, value: np.ndarray, ahead: np.ndarray, context: LaneContext,
+                   at_fault_step: np.ndarray, bound_s: float | None) -> np.ndarray:
+    """`time_to_collision` step 4 on the pairs that hit (TTC ``value`` [s] each): those ahead
+    count; those beside count where the map context says the ego is off one lane or in an
+    intersection (with ``bound_s``, asked only for rows not failing the bound already). Writes the
+    minimum per step into ttc, and 0 at steps with a new at-fault collision."""
+    relevant = ahead.copy()
+    side = np.flatnonzero(~ahead)
+    if bound_s is not None and len(side):
+        failing = at_fault_step.any(-1)
+        failing[p.b[ahead & (value <= bound_s)]] = True
+        side = side[~failing[p.b[side]]]
     if len(side):
         off_lanes, in_junction = context(p.b[side], p.t[side])
-        hit[side] = off_lanes | in_junction
-    np.minimum.at(ttc.reshape(-1), p.ef[hit], k[hit] * TTC_STEP_S)
+        relevant[side] = off_lanes | in_junction
+    np.minimum.at(ttc.reshape(-1), p.ef[relevant], value[relevant])
     ttc[at_fault_step] = 0.0
     return ttc
 
 
 def _compiled_ttc(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context: LaneContext, pairs: Pairs,
-                  horizon_s: float, ttc: np.ndarray, at_fault_step: np.ndarray) -> np.ndarray:
-    """`time_to_collision` with steps 1-3 and the ahead test in `contact_kernels.ttc_hits`; the
-    map context for the hits beside the ego, and the minimum per step, as the array code."""
+                  horizon_s: float, ttc: np.ndarray, at_fault_step: np.ndarray, bound_s: float | None
+                  ) -> np.ndarray:
+    """`time_to_collision` with steps 1-3 and the ahead test in `contact_kernels.ttc_hits`, then
+    step 4 (`_relevant_hits`) as the array code."""
     num = len(pairs.ef)
     index, value, ahead = np.empty(num, np.int64), np.empty(num), np.empty(num, bool)
     obj_speed = np.where(obj.static[..., None], 0.0, np.hypot(obj.vx, obj.vy)).reshape(-1)
@@ -434,15 +452,8 @@ def _compiled_ttc(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context: Lan
         *_flat(obj, "max_radius", "length", "width"), types.EGO.rear_axle_to_center_m, np.cos(BEHIND_ANGLE_RAD),
         np.cos(AHEAD_ANGLE_RAD), TTC_STOPPED_SPEED_MPS, TTC_STEP_S, horizon_s, 2.0 * TTC_HORIZON_S,
         geometry.TOUCH_TOL_M, index, value, ahead)
-    p, value, ahead = pairs.select(index[:count]), value[:count], ahead[:count]
-    hit = ahead.copy()
-    side = np.flatnonzero(~ahead)
-    if len(side):
-        off_lanes, in_junction = context(p.b[side], p.t[side])
-        hit[side] = off_lanes | in_junction
-    np.minimum.at(ttc.reshape(-1), p.ef[hit], value[hit])
-    ttc[at_fault_step] = 0.0
-    return ttc
+    return _relevant_hits(ttc, pairs.select(index[:count]), value[:count], ahead[:count], context, at_fault_step,
+                          bound_s)
 
 
 def _flat(boxes: EgoBoxes | ObjectBoxes, *names: str) -> list[np.ndarray]:

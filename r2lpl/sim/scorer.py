@@ -185,7 +185,8 @@ def score_candidates(ego_poses: np.ndarray, ego_speed: np.ndarray, agents: types
     valid = ego.valid
     pairs = collisions.candidate_pairs(ego, objects, cfg.ttc_horizon_s, swept=True)
     col = collisions.find_collisions(ego, objects, lane_ctx, pairs)
-    ttc = collisions.time_to_collision(ego, objects, col, lane_ctx, pairs, cfg.ttc_horizon_s)
+    ttc = collisions.time_to_collision(ego, objects, col, lane_ctx, pairs, cfg.ttc_horizon_s,
+                                       bound_s=collisions.LEAST_MIN_TTC_S)  # only the verdict counts
     step_progress = metrics.lane_progress(lane, m["s"].reshape(num_cand, num_steps), valid)
     direction, _ = metrics.driving_direction_compliance(step_progress, valid, cfg.dt)
     overspeed = np.maximum(0.0, np.nan_to_num(np.abs(ego.speed) - m["speed_limit"].reshape(num_cand, num_steps)))

@@ -63,3 +63,26 @@ def test_compiled_collisions_and_ttc_equal_the_array_code_to_the_bit(seed, share
     # the scenes exercise every branch: contacts, at-fault ones, and finite TTCs above zero
     assert len(col_ref.b) > 5 and col_ref.at_fault.any()
     assert ((ttc_ref > 0) & np.isfinite(ttc_ref)).sum() > 10
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_ttc_with_a_bound_keeps_the_verdict_and_asks_the_map_less(compiled) -> None:
+    ego, obj = crowded_scene(4, num_rows=40)
+    pairs = collisions.candidate_pairs(ego, obj, 0.9, swept=True)
+    col = collisions.find_collisions(ego, obj, lane_context, pairs)
+    asked = {"full": 0, "bound": 0}
+
+    def counting(name):
+        def ctx(b, t):
+            asked[name] += len(b)
+            return lane_context(b, t)
+        return ctx
+
+    full = collisions.time_to_collision(ego, obj, col, counting("full"), pairs, 0.9, compiled=compiled)
+    bound = collisions.time_to_collision(ego, obj, col, counting("bound"), pairs, 0.9, compiled=compiled,
+                                         bound_s=collisions.LEAST_MIN_TTC_S)
+    verdict = collisions.ttc_within_bound(full, ego.valid)
+    assert np.array_equal(collisions.ttc_within_bound(bound, ego.valid), verdict)
+    assert 0 < verdict.sum() < len(verdict)  # both verdicts occur
+    assert asked["bound"] < asked["full"]
+    assert np.all(bound >= full) and not verdict[np.any(bound != full, -1)].any()  # only failing rows read larger
