@@ -70,13 +70,18 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=9, help="timed forwards of the cpu preset")
     ap.add_argument("--paper-repeats", type=int, default=1, help="timed forwards of the paper preset")
+    ap.add_argument("--presets", default="cpu,paper", help="comma-separated presets to time (the paper "
+                    "preset's forward takes minutes on a shared core)")
     args = ap.parse_args()
+    presets = args.presets.split(",")
     torch.set_num_threads(1)
     peak = peak_flops()
     print(f"peak: {peak / 1e9:.1f} GFLOP/s (fp32 {PEAK_N}^3 matmul, 1 thread)")
     obs = first_observation(args.batch)
     out = {}
     for name, reps in (("cpu", args.repeats), ("paper", args.paper_repeats)):
+        if name not in presets:
+            continue
         r = bench_preset(name, obs, reps)
         out[name] = r
         print(f"{name}: {r['params'] / 1e6:.2f} M params, {r['ms_per_batch64']:.1f} ms / batch of {args.batch} "
@@ -84,8 +89,7 @@ def main() -> None:
               f"{r['achieved_flops'] / 1e9:.1f} GFLOP/s = {100 * r['achieved_flops'] / peak:.0f}% of peak; "
               f"features {r['features_ms_per_batch64']:.1f} ms / batch")
     _common.emit({
-        "cpu_ms_per_batch64": round(out["cpu"]["ms_per_batch64"], 1),
-        "paper_ms_per_batch64": round(out["paper"]["ms_per_batch64"], 1),
+        **{f"{k}_ms_per_batch64": round(v["ms_per_batch64"], 1) for k, v in out.items()},
         "thread_cpu_ms_per_batch64": {k: round(v["thread_cpu_ms_per_batch64"], 1) for k, v in out.items()},
         "params": {k: v["params"] for k, v in out.items()},
         "flops": {k: round(v["flops_per_scene"]) for k, v in out.items()},

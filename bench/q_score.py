@@ -110,7 +110,8 @@ def main() -> None:
           f"{1e3 * ms / (args.candidates * args.steps):13.2f} {np.mean(result.q > 0):9.2f} {result.q.max():7.3f}")
     for name, value in result.components.items():
         print(f"  mean {name:<22} {value.mean():.3f}")
-    _common.emit({"ms_per_call": round(ms, 2), "candidates": args.candidates, "steps": args.steps,
+    _common.emit({"ms_per_call": round(ms, 2), "cpu_ms_per_call": round(1e3 * float(np.median(cpu)), 2),
+                  "candidates": args.candidates, "steps": args.steps,
                   "objects": args.objects})
 
 

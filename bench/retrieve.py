@@ -101,7 +101,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scenarios", type=int, default=8)
     ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--controllers", default=",".join(retrieve.CONTROLLERS),
+                    help="comma-separated rollout controllers to time (the default one always runs)")
     args = ap.parse_args()
+    wanted = args.controllers.split(",")
     library = fan_library()
     result, rows, steps = mined_states(args.scenarios, args.frames)
     figures = {}
@@ -109,7 +112,7 @@ def main() -> None:
           f"{'Q':>7} {'signals':>8} {'retrieved':>9} {'lost':>5}  classes")
     default = retrieve.RetrievalConfig().controller
     runs = {}
-    for controller in (default, *(c for c in retrieve.CONTROLLERS if c != default)):
+    for controller in (default, *(c for c in retrieve.CONTROLLERS if c != default and c in wanted)):
         r = runs[controller] = run(result, rows, steps, library, controller)
         m = r["ms"]
         print(f"{controller:>10} {r['frames_per_s']:9.1f} {r['cpu_frames_per_s']:8.1f} {r['candidates']:6.0f} "
@@ -122,7 +125,7 @@ def main() -> None:
             figures[f"{k}_ms{suffix}"] = round(m[k], 2)
         figures[f"candidates{suffix}"] = round(r["candidates"], 1)
     for other in ("lqr", "lqr-batch"):
-        if other != default:
+        if other != default and other in runs:
             same, dy = agreement(runs[default]["outcomes"], runs[other]["outcomes"])
             print(f"{default} vs {other}: same teacher anchor at {100 * same:.0f} % of the frames both retrieve, "
                   f"mean |y* difference| {dy:.3f}")
