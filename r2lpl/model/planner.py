@@ -295,11 +295,13 @@ class AnchorPlanner(nn.Module):
     def encode_scene(self, f: features_lib.SceneFeatures) -> tuple[torch.Tensor, torch.Tensor]:
         """Scene tokens (B, N, D) after the encoder and their validity (B, N).
 
-        Without autograd the encoder reads only the valid tokens (`valid_tokens_first`: N is then
-        the batch's largest valid count): an invalid token is masked as a key everywhere, so no
-        valid token and no logit depends on it."""
-        x, valid = self.scene_tokens(f)
-        if not torch.is_grad_enabled():
+        Without autograd the point encoders skip the slots empty in every scene (`occupied_slots`)
+        and the encoder reads only the valid tokens (`valid_tokens_first`: N is then the batch's
+        largest valid count): an invalid token is masked as a key everywhere, so no valid token
+        and no logit depends on it."""
+        inference = not torch.is_grad_enabled()
+        x, valid = self.scene_tokens(occupied_slots(f) if inference else f)
+        if inference:
             x, valid = valid_tokens_first(x, valid)
         for block in self.encoder:
             x = block(x, valid)
@@ -380,6 +382,25 @@ class AnchorPlanner(nn.Module):
             return self._decode(queries, kv, key_mask)
         chunks = [self._decode(queries[..., i:i + step, :], kv, key_mask) for i in range(0, n, step)]
         return torch.cat(chunks, 1)  # (B, K) or (B, C)
+
+
+# each modality's slot fields (axis 1 of SceneFeatures), by the field that says a slot is valid
+_SLOT_FIELDS = {"agent_valid": ("agents", "agents_mask", "agent_type", "agent_size"),
+                "lane_valid": ("lanes", "lane_route", "lane_speed_limit", "lane_speed_limit_valid", "lane_light",
+                               "lane_connector"),
+                "static_valid": ("static", "static_size", "static_type")}
+
+
+def occupied_slots(f: features_lib.SceneFeatures) -> features_lib.SceneFeatures:
+    """The features with each modality's slots cut after the last one valid in some scene (the
+    features fill slots nearest first, so that is the batch's largest count): the slots cut are
+    empty in every scene, tokens nothing attends to."""
+    cut = {}
+    for valid_name, names in _SLOT_FIELDS.items():
+        used = getattr(f, valid_name).any(0).nonzero()
+        n = int(used.max()) + 1 if len(used) else 0
+        cut.update({k: getattr(f, k)[:, :n] for k in (valid_name, *names)})
+    return dataclasses.replace(f, **cut)
 
 
 def valid_tokens_first(memory: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -96,6 +96,20 @@ def test_valid_tokens_first_keeps_the_valid_tokens_in_order_and_cuts_the_padding
     assert out[..., 0].tolist() == [[0.0, 2.0, 1.0], [6.0, 7.0, 8.0]]
 
 
+def test_occupied_slots_cut_only_the_slots_empty_in_every_scene(feats) -> None:
+    f = feats.to_torch()
+    cut = planner.occupied_slots(f)
+    for valid_name, names in (("agent_valid", ("agents", "agent_type")), ("lane_valid", ("lanes", "lane_light")),
+                              ("static_valid", ("static",))):
+        valid, kept = getattr(f, valid_name), getattr(cut, valid_name)
+        n = kept.shape[1]
+        assert torch.equal(kept, valid[:, :n]) and not valid[:, n:].any()
+        assert n == 0 or valid[:, n - 1].any()
+        assert all(torch.equal(getattr(cut, k), getattr(f, k)[:, :n]) for k in names)
+    assert cut.lane_valid.shape[1] < f.lane_valid.shape[1]  # the rich scenes leave lane slots empty
+    assert torch.equal(cut.ego_history, f.ego_history)
+
+
 @pytest.mark.parametrize("which", ["kept-cpu-base", "random-tiny"])
 def test_inference_logits_equal_the_autograd_path_and_pick_the_same_anchors(which) -> None:
     """Without autograd the planner drops invalid tokens and decodes in cache-sized chunks; its
