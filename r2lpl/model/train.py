@@ -5,8 +5,8 @@ anchor plus random negatives) with AdamW, a linear warm-up and cosine decay to a
 writes the checkpoint. Same samples + config + seed → the same weights (one torch.Generator
 drives shuffling and negatives; deterministic algorithms on).
 
-`pretrain_from_scenarios` is the whole stage as the CLI runs it: anchor library from the
-training scenarios, expert samples, training, held-out figures.
+The stage around it (anchor library, expert samples, this training, from one config) is
+`tasks.pretrain`.
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ from r2lpl.model import perturb as perturb_lib
 from r2lpl.model import planner as planner_lib
 from r2lpl.model import samples as samples_lib
 from r2lpl.model import schedule
-from r2lpl.model import targets as targets_lib
 from r2lpl.sim import types
 
 
@@ -322,61 +321,6 @@ def build_library(scenario_set: types.ScenarioSet, k: int, seed: int = 0, stride
             if stride == 1:
                 raise
     raise AssertionError("unreachable")
-
-
-def pretrain_from_scenarios(train_set: types.ScenarioSet, val_set: types.ScenarioSet | None, preset: str,
-                            out_dir: str | pathlib.Path, train_cfg: TrainConfig, stride_steps: int = 5,
-                            workers: int = 1, target_cfg: targets_lib.TargetConfig = targets_lib.TargetConfig(),
-                            on_stage: Callable[[str, int], Callable[[int], None] | None] | None = None,
-                            on_progress: Callable[[dict], None] | None = None,
-                            perturb_cfg: perturb_lib.PerturbConfig | None = None) -> dict:
-    """The pretraining stage: OUT/anchors.npz (K of the preset, from train_set), expert samples
-    of train_set (with perturbed copies per perturb_cfg, default the preset's PRESET_PERTURB;
-    validation samples from val_set, else from held-out training scenarios, never perturbed),
-    OUT/planner.pt. Returns the figures (dict) the CLI reports; on_stage(name, total) may
-    return a per-scenario progress callback for the sampling stages."""
-    out_dir = pathlib.Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    figures: dict = {"preset": preset, "targets": {"strategy": target_cfg.strategy, "num_nearest": target_cfg.num_nearest},
-                     "train_config": dataclasses.asdict(train_cfg)}
-    t0 = time.perf_counter()
-    if val_set is None:
-        train_set, val_set = split_holdout(train_set)
-        figures["validation"] = f"held out {len(val_set)} training scenarios"
-    else:
-        figures["validation"] = f"{len(val_set)} validation scenarios"
-    library = build_library(train_set, anchors_lib.PRESET_K[preset], seed=train_cfg.seed)
-    anchors_lib.save_library(library, out_dir / "anchors.npz")
-    figures["library"] = {"id": library.id, "k": library.size, "seconds": time.perf_counter() - t0}
-
-    planner_cfg = planner_lib.PlannerConfig.preset(preset)
-    if planner_cfg.num_anchors != library.size:
-        planner_cfg = dataclasses.replace(planner_cfg, num_anchors=library.size)
-    feature_cfg = planner_cfg.features
-
-    perturb_cfg = preset_perturb_config(preset) if perturb_cfg is None else perturb_cfg
-    figures["perturb"] = dataclasses.asdict(perturb_cfg)
-
-    def sample(name: str, scenario_set: types.ScenarioSet,
-               perturb: perturb_lib.PerturbConfig = perturb_lib.PerturbConfig()) -> samples_lib.SampleSet | None:
-        if not len(scenario_set):
-            return None
-        t = time.perf_counter()
-        cb = on_stage(name, len(scenario_set)) if on_stage else None
-        out = samples_lib.expert_samples(scenario_set, library, feature_cfg, target_cfg, stride_steps, workers,
-                                         on_batch=cb, perturb_cfg=perturb)
-        secs = time.perf_counter() - t
-        figures[name] = {"scenarios": len(scenario_set), "samples": out.size, "seconds": secs,
-                         "samples_per_s": out.size / max(secs, 1e-9),
-                         "with_positive": int(out.has_positive.sum())}
-        return out
-
-    train_samples = sample("train_samples", train_set, perturb_cfg)
-    val_samples = sample("val_samples", val_set)
-    result = pretrain(train_samples, val_samples, library, planner_cfg, train_cfg, out_dir, on_progress)
-    figures["train"] = {k: v for k, v in result.to_dict().items() if k != "step_loss"}
-    figures["seconds"] = time.perf_counter() - t0
-    return figures
 
 
 def write_report(figures: dict, path: str | pathlib.Path) -> pathlib.Path:

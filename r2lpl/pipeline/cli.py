@@ -13,6 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from r2lpl.pipeline import cli_common
+from r2lpl.tasks import pretrain as pretrain_lib
 
 app = cli_common.app  # the `r2lpl` entry point (pyproject.toml)
 console, out_console, _fail = cli_common.console, cli_common.out_console, cli_common.fail
@@ -360,52 +361,34 @@ def _print_r2(s: dict, title: str) -> None:
     out_console.print(t)
 
 
-class Preset(str, enum.Enum):
-    tiny = "tiny"
-    cpu = "cpu"
-    paper = "paper"
-
-
-class TargetStrategy(str, enum.Enum):
-    distance = "distance"
-    scorer = "scorer"
-
-
 @app.command()
+@cli_common.config_options(pretrain_lib.PretrainConfig, skip=("scenarios", "train", "base_checkpoint"))
 def pretrain(
     scenarios: Annotated[pathlib.Path, typer.Option(help="Training scenario set folder (FORMAT.md).")],
     out: Annotated[pathlib.Path, typer.Option(help="Folder for anchors.npz, planner.pt, pretrain.json.")],
-    preset: Annotated[Preset, typer.Option(help="Model size and anchor count K (tiny = tests).")] = Preset.cpu,
     val_scenarios: Annotated[Optional[pathlib.Path], typer.Option(
         help="Validation set: its loss and the checkpoint's closed-loop NR score (default: the loss on "
              "held-out training scenarios, no closed loop).")] = None,
-    epochs: Annotated[Optional[int], typer.Option(
-        min=1, help="Passes over the samples (default per preset: cpu 12, tiny 20, paper 30 as METHOD.md).")] = None,
-    lr: Annotated[Optional[float], typer.Option(
-        min=0.0, help="Peak learning rate (default per preset: cpu/tiny 5e-4, paper 1e-4).")] = None,
-    warmup_steps: Annotated[Optional[int], typer.Option(
-        min=0, help="Warm-up steps (default per preset: cpu/tiny 300, paper 1000).")] = None,
-    targets: Annotated[Optional[TargetStrategy], typer.Option(
-        help="Expert-state targets (METHOD.md §3): distance to the expert future, or Q of the nearest "
-             "anchors (scorer; biased to speed with a 1024-anchor library, see README).")] = None,
-    max_steps: Annotated[Optional[int], typer.Option(min=1, help="Stop after this many optimiser steps.")] = None,
-    stride: Annotated[int, typer.Option(min=1, help="Simulation steps between expert samples.")] = 5,
-    seed: Annotated[int, typer.Option(min=0, help="Seed of the library, initialisation and batches.")] = 0,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes for sampling and evaluation.")] = 1,
+    overrides: list[str] = (),
 ) -> None:
-    """Pretrain the base policy on expert states: anchor library, samples, training (METHOD.md §3)."""
-    from r2lpl.model import train as train_lib
+    """Pretrain the base policy on expert states: anchor library, samples, training (METHOD.md §3).
+    The options below --workers are the pipeline's `pretrain` section (`r2lpl config pretrain`)."""
+    from r2lpl.pipeline import config as config_lib
 
+    try:
+        cfg = config_lib.section_from(pretrain_lib.PretrainConfig, {"scenarios": {"path": str(scenarios),
+                                                                                  "workers": workers}},
+                                      overrides, "r2lpl pretrain")
+    except config_lib.ConfigError as e:
+        _fail(str(e))
+    if cfg.base_checkpoint:
+        _fail("r2lpl pretrain: base_checkpoint starts a run from a trained base; this command trains one")
     train_set = _read_set(scenarios)
     val_set = None
     if val_scenarios:  # the same folder is read once: its maps are then built once
         same = val_scenarios.resolve() == scenarios.resolve()
         val_set = train_set if same else _read_set(val_scenarios)
-    from r2lpl.model import targets as targets_lib
-
-    cfg = train_lib.preset_train_config(preset.value, epochs=epochs, lr=lr, warmup_steps=warmup_steps,
-                                        max_steps=max_steps, seed=seed)
-    target_cfg = targets_lib.TargetConfig(strategy=(targets or TargetStrategy(targets_lib.PRETRAIN_STRATEGY)).value)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
                   transient=True) as progress:
@@ -423,16 +406,17 @@ def pretrain(
                             info=f"loss {p['loss']:.3f} · {p['samples_per_s']:.0f} samples/s")
 
         try:
-            figures = train_lib.pretrain_from_scenarios(train_set, val_set, preset.value, out, cfg, stride,
-                                                        workers, target_cfg, on_stage=on_stage,
-                                                        on_progress=on_progress)
+            figures = pretrain_lib.pretrain_from_scenarios(train_set, val_set, cfg, out, on_stage=on_stage,
+                                                           on_progress=on_progress)
         except ValueError as e:
             _fail(str(e))
         if val_set is not None:
             figures["closed_loop"] = _closed_loop_nr(val_set, out / "planner.pt", workers, progress)
+    from r2lpl.model import train as train_lib
+
     train_lib.write_report(figures, out / "pretrain.json")
     t = figures["train"]
-    table = Table(title=f"pretrain · {preset.value} · {scenarios}")
+    table = Table(title=f"pretrain · {cfg.preset} · {scenarios}")
     table.add_column("figure")
     table.add_column("value", justify="right")
     table.add_row("anchors K", str(figures["library"]["k"]))

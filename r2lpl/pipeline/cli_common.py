@@ -1,9 +1,17 @@
-"""What every `r2lpl` command shares: the root Typer app, the consoles, and the one-line error."""
+"""What every `r2lpl` command shares: the root Typer app, the consoles, the one-line error, and
+`config_options` (a command's options taken from a stage config type)."""
 
 from __future__ import annotations
 
+import functools
+import inspect
+import typing
+from typing import Annotated, Any, Callable, Optional
+
 import typer
 from rich.console import Console
+
+from r2lpl import configs
 
 app = typer.Typer(help="R²LPL: rollout-retrieval lifelong policy learning for driving planners.",
                   no_args_is_help=True, pretty_exceptions_enable=False)
@@ -17,3 +25,42 @@ def fail(message: str) -> None:
 
     console.print(f"[red]error:[/red] {escape(message)}", soft_wrap=True)
     raise typer.Exit(2)
+
+
+SET_HELP = "Any field: field=value, the value as YAML (repeatable), e.g. train.max_steps=2."
+
+
+def config_options(cls: type, skip: tuple[str, ...] = ()) -> Callable[[Callable], Callable]:
+    """Decorator: one ``--field-name VALUE`` option per field of the config class ``cls`` (less
+    ``skip``), its help the field's description, type, bounds and default (`configs.describe`),
+    and a repeatable ``--set field=value`` for the rest. The command receives them all as
+    ``overrides: list[str]`` of ``field=value`` (the options first, then ``--set``), to be read
+    as `pipeline.config` reads ``--set`` (`config.section_from`): values are YAML, the class checks them."""
+    from rich.markup import escape
+
+    rows = [row for row in configs.describe(cls) if row[0] not in skip]
+
+    def decorate(fn: Callable) -> Callable:
+        sig = inspect.signature(fn)
+        hints = typing.get_type_hints(fn, include_extras=True)
+        own = [p.replace(annotation=hints.get(p.name, p.annotation))
+               for p in sig.parameters.values() if p.name != "overrides"]
+        added = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[
+            Optional[str], typer.Option(f"--{name.replace('_', '-')}", metavar="VALUE", show_default=False,
+                                        help=escape(f"{text[:1].upper()}{text[1:]} [{type_}; default {default!r}]"))])
+                 for name, type_, default, text in rows]
+        added.append(inspect.Parameter("set_", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[
+            Optional[list[str]], typer.Option("--set", metavar="FIELD=VALUE", help=SET_HELP)]))
+
+        @functools.wraps(fn)
+        def command(**kwargs: Any) -> Any:
+            values = {name: kwargs.pop(name) for name, *_ in rows}
+            given = [f"{name}={value}" for name, value in values.items() if value is not None]
+            return fn(**kwargs, overrides=given + list(kwargs.pop("set_") or ()))
+
+        params = own + added
+        command.__signature__ = sig.replace(parameters=params)
+        command.__annotations__ = {p.name: p.annotation for p in params}
+        return command
+
+    return decorate

@@ -139,7 +139,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     "cpu": {
         "scenarios": {"split": "synth-random", "num": 2, "workers": 2},
         "evaluate": {"planners": ["pdm", "idm"], "agents": ["log", "idm"], "batch_size": 64, "shards": 4},
-        "pretrain": {"preset": "cpu", "epochs": 10,
+        "pretrain": {"preset": "cpu", "epochs": 10, "batch_size": 64,
                      "scenarios": {"split": "synth-train", "num": 8, "workers": 2}},
         # 6-13 steps/s (batch 24 + memory batch 24, cpu planner) measured on a loaded 2-core machine:
         # the step cap bounds a round at ~1.5-3 min (20 epochs of a few hundred targets fit under it)
@@ -325,6 +325,19 @@ def section_of(name: str, stored: dict[str, Any] | None) -> Any:
     """Section ``name`` of a stored run config (`config_json`), as its config type; fields the
     stored JSON lacks take their defaults."""
     return pydantic.TypeAdapter(SECTIONS[name]).validate_python(stored or {})
+
+
+def section_from(cls: type, values: dict[str, Any], overrides: list[str] | tuple[str, ...], source: str) -> Any:
+    """A section's config type from ``values``, then ``field=value`` overrides (YAML values, as
+    ``--set section.field=value`` without the section); a bad one is refused in one line naming
+    ``source`` and the field (`ConfigError`)."""
+    over = parse_overrides(list(overrides))
+    try:
+        return pydantic.TypeAdapter(cls).validate_python(_merge(values, over))
+    except pydantic.ValidationError as e:
+        raise ConfigError(_one_line(e, source)) from None
+    except ValueError as e:  # a relation the type's own __post_init__ checks
+        raise ConfigError(f"{source}: {e}") from None
 
 
 def fields_of(cls: type) -> list[tuple[str, str, Any, str]]:

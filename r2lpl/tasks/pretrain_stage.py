@@ -1,12 +1,11 @@
 """Stage `pretrain`: the base planner pi_0 by imitation of the expert (METHOD.md §1-3).
 
-Thin wrappers over the model package (issue 4), each a resumable stage of round 0:
-1. `make_anchors`: k-means anchor library over the training set's expert futures
-   (``pretrain/anchors.npz``; model.anchors);
-2. `make_samples`: expert-state samples, split train/val by scenario
-   (``pretrain/samples-train.npz``, ``samples-val.npz``; model.samples.expert_samples,
-   held-out scenarios by model.train.split_holdout);
-3. `train_planner`: model.train.pretrain → ``train/checkpoint.pt`` (model.checkpoint format).
+Thin wrappers over the rule's steps (`tasks.pretrain`), each a resumable stage of round 0:
+1. `make_anchors`: `pretrain.build_library` over the training set's expert futures
+   (``pretrain/anchors.npz``);
+2. `make_samples`: `pretrain.split_holdout` and `pretrain.expert_samples_of`
+   (``pretrain/samples-train.npz``, ``samples-val.npz``);
+3. `train_planner`: `pretrain.train_planner` → ``train/checkpoint.pt`` (model.checkpoint format).
 With ``base_checkpoint`` set, steps 1 and 3 take that checkpoint's library and weights instead.
 Outside round 0, `make_set_samples` makes the expert-state samples of a whole set (expert-log
 SFT trains on the rounds' own set: ``round=<r>/expert-samples/``).
@@ -18,7 +17,6 @@ import dataclasses
 import os
 import pathlib
 import shutil
-from typing import Any
 
 import pydantic
 from prefect import task
@@ -47,7 +45,7 @@ def _section(cfg: pretrain_lib.PretrainConfig, *fields: str) -> dict:
 
 def make_anchors(root: str, run: str, scen: scenarios_task.ScenarioSetRef,
                  cfg: pretrain_lib.PretrainConfig) -> common.ArtifactRef:
-    from r2lpl.model import anchors, train
+    from r2lpl.model import anchors
 
     st, cat = common.open_store(root)
 
@@ -55,8 +53,7 @@ def make_anchors(root: str, run: str, scen: scenarios_task.ScenarioSetRef,
         if cfg.base_checkpoint:
             lib = base_model(cfg)[1]
         else:
-            lib = train.build_library(scenarios_task.load_set(root, scen), anchors.PRESET_K[cfg.preset],
-                                      seed=cfg.seed, stride_steps=cfg.stride_steps)
+            lib = pretrain_lib.build_library(scenarios_task.load_set(root, scen), cfg)
         rel = st.artifact_path(run, ROUND, "pretrain", "anchors", ext="npz")
         anchors.save_library(lib, st.abspath(rel))  # atomic
         return [common.register(cat, run=run, round_=ROUND, stage="anchors", shard=None, name="anchors",
@@ -98,50 +95,21 @@ def base_inputs(cfg: pretrain_lib.PretrainConfig) -> list[str]:
     return [store.sha256_file(cfg.base_checkpoint)]
 
 
-def planner_config(preset: str, library):
-    """The preset's PlannerConfig, sized to the library (a small set may give fewer anchors)."""
-    from r2lpl.model import planner
-
-    planner_cfg = planner.PlannerConfig.preset(preset)
-    if planner_cfg.num_anchors != library.size:
-        planner_cfg = dataclasses.replace(planner_cfg, num_anchors=library.size)
-    return planner_cfg
-
-
-def holdout_every(val_fraction: float) -> int:
-    """model.train.split_holdout's ``every`` for a validation fraction (0: a huge period)."""
-    return max(2, int(round(1.0 / val_fraction))) if val_fraction > 0 else 10**9
-
-
-def expert_samples_of(scenario_set, library, cfg: pretrain_lib.PretrainConfig, perturbed: bool = False):
-    """Expert-state samples of a ScenarioSet with the section's stride and target strategy and the
-    preset's features (what both the pretraining samples and expert-log SFT's are made with);
-    ``perturbed``: with the preset's perturbed copies (model.train.PRESET_PERTURB), as the
-    pretraining's training samples are made."""
-    from r2lpl.model import perturb, samples, targets, train
-
-    return samples.expert_samples(scenario_set, library, planner_config(cfg.preset, library).features,
-                                  targets.TargetConfig(strategy=cfg.target_strategy),
-                                  stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers,
-                                  on_batch=common.progress(len(scenario_set), "scenarios"),
-                                  perturb_cfg=train.preset_perturb_config(cfg.preset) if perturbed
-                                  else perturb.PerturbConfig())
-
-
 def make_samples(root: str, run: str, scen: scenarios_task.ScenarioSetRef, anchors_ref: common.ArtifactRef,
                  cfg: pretrain_lib.PretrainConfig) -> tuple[common.ArtifactRef, common.ArtifactRef | None]:
-    from r2lpl.model import anchors, train
+    from r2lpl.model import anchors
 
     st, cat = common.open_store(root)
 
     def compute(key: str) -> list[common.ArtifactRef]:
-        train_set, val_set = train.split_holdout(scenarios_task.load_set(root, scen), holdout_every(cfg.val_fraction))
+        train_set, val_set = pretrain_lib.split_holdout(scenarios_task.load_set(root, scen), cfg)
         library = anchors.load_library(st.abspath(anchors_ref.rel_path))
         out = []
         for part_name, part_set in (("train", train_set), ("val", val_set)):
             if not len(part_set):  # a one-scenario set holds nothing out: no validation samples
                 continue
-            part = expert_samples_of(part_set, library, cfg, perturbed=part_name == "train")
+            part = pretrain_lib.expert_samples_of(part_set, library, cfg, perturbed=part_name == "train",
+                                                  on_batch=common.progress(len(part_set), "scenarios"))
             rel = st.artifact_path(run, ROUND, "pretrain", "samples", shard=part_name, ext="npz")
             part.save(st.abspath(rel))  # atomic
             out.append(common.register(cat, run=run, round_=ROUND, stage="samples", shard=part_name, name="samples",
@@ -166,7 +134,9 @@ def make_set_samples(root: str, run: str, round_: int, scen: scenarios_task.Scen
 
     def compute(key: str) -> list[common.ArtifactRef]:
         library = anchors.load_library(st.abspath(anchors_ref.rel_path))
-        part = expert_samples_of(scenarios_task.load_set(root, scen), library, cfg)
+        scenario_set = scenarios_task.load_set(root, scen)
+        part = pretrain_lib.expert_samples_of(scenario_set, library, cfg,
+                                              on_batch=common.progress(len(scenario_set), "scenarios"))
         rel = st.artifact_path(run, round_, "expert-samples", "samples", shard=scen.name, ext="npz")
         part.save(st.abspath(rel))  # atomic
         return [common.register(cat, run=run, round_=round_, stage="expert-samples", shard=scen.name,
@@ -178,19 +148,9 @@ def make_set_samples(root: str, run: str, round_: int, scen: scenarios_task.Scen
     return res.files[0]
 
 
-def train_config(cfg: pretrain_lib.PretrainConfig) -> Any:
-    """model.train.TrainConfig from the section: the planner preset's schedule
-    (`train.preset_train_config`, as `r2lpl pretrain --preset`), the section's named fields where
-    given, then ``train:`` passed through (an unknown field there is refused by TrainConfig)."""
-    from r2lpl.model import train
-
-    ours = {"epochs": cfg.epochs, "batch_size": cfg.batch_size, "lr": cfg.learning_rate, "seed": cfg.seed}
-    return train.preset_train_config(cfg.preset, **{**ours, **cfg.train})
-
-
 def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_train: common.ArtifactRef,
                   samples_val: common.ArtifactRef | None, cfg: pretrain_lib.PretrainConfig) -> common.ArtifactRef:
-    from r2lpl.model import anchors, samples, train
+    from r2lpl.model import anchors, samples
 
     st, cat = common.open_store(root)
     log = common.logger()
@@ -204,7 +164,6 @@ def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_
             return [common.register(cat, run=run, round_=ROUND, stage="train", shard=None, name="checkpoint",
                                     file=copied, key=key, fmt="pt")]
         library = anchors.load_library(st.abspath(anchors_ref.rel_path))
-        planner_cfg = planner_config(cfg.preset, library)
         work = pathlib.Path(st.abspath(rel)).with_name(f".pretrain-{key[:12]}")
         shutil.rmtree(work, ignore_errors=True)
         steps = common.progress(0, "steps", label="pretrain training")
@@ -213,11 +172,10 @@ def train_planner(root: str, run: str, anchors_ref: common.ArtifactRef, samples_
             steps.total = info["total_steps"]
             steps.update(info["step"], f"loss {info['loss']:.4f}")
 
-        result = train.pretrain(samples.SampleSet.load(st.abspath(samples_train.rel_path)),
-                                samples.SampleSet.load(st.abspath(samples_val.rel_path)) if samples_val else None,
-                                library, planner_cfg,
-                                train_config(cfg), work,
-                                on_progress=on_step)
+        result = pretrain_lib.train_planner(
+            samples.SampleSet.load(st.abspath(samples_train.rel_path)),
+            samples.SampleSet.load(st.abspath(samples_val.rel_path)) if samples_val else None,
+            library, cfg, work, on_progress=on_step)
         log.info("pretrain: %d steps, train loss %.4f, %.0f samples/s", result.steps, result.train_loss,
                  result.samples_per_s)
         os.replace(result.checkpoint_path, st.abspath(rel))  # same folder tree: an atomic rename

@@ -97,7 +97,7 @@ def test_pretrain_command_smoke(tmp_path) -> None:
     out = tmp_path / "out"
     res = CliRunner().invoke(cli.app, ["pretrain", "--scenarios", str(tmp_path / "set"), "--preset", "tiny",
                                        "--out", str(out), "--val-scenarios", str(tmp_path / "set"),
-                                       "--max-steps", "2", "--stride", "20", "--seed", "3"])
+                                       "--set", "train.max_steps=2", "--stride-steps", "20", "--seed", "3"])
     assert res.exit_code == 0, res.output
     for name in ("anchors.npz", "planner.pt", "pretrain.json"):
         assert (out / name).is_file(), name

@@ -46,7 +46,7 @@ def test_pipeline_pretraining_follows_the_planner_presets_schedule_unless_told()
     # one recipe: `r2lpl pretrain --preset cpu` and the pipeline's pretrain stage share the lr and
     # warm-up of model.train.PRESET_OVERRIDES; the section's own fields still win where given
     from r2lpl.model import train
-    from r2lpl.tasks import pretrain_stage as pretrain
+    from r2lpl.tasks import pretrain
 
     cpu = config_lib.load_config(preset="cpu").pretrain
     assert pretrain.train_config(cpu) == train.preset_train_config("cpu", epochs=10, batch_size=64, seed=0)
