@@ -15,7 +15,7 @@ import pyarrow as pa
 
 from r2lpl import jsonable
 from r2lpl.model import train
-from r2lpl.storage import catalog as catalog_lib
+from r2lpl.storage import sql as sql_lib
 
 
 def _old_train_clean(x):  # model/train.py: write_report's cleaner before the helper
@@ -72,8 +72,8 @@ def test_sql_json_and_csv_are_byte_identical_to_the_old_cleaner() -> None:
     })
     names = t.column_names
     rows = list(zip(*(col.to_pylist() for col in t.columns)))
-    assert catalog_lib.to_json(t) == json.dumps([{k: _old_plain(v) for k, v in zip(names, r)} for r in rows])
-    lines = catalog_lib.to_csv(t).splitlines()
+    assert sql_lib.to_json(t) == json.dumps([{k: _old_plain(v) for k, v in zip(names, r)} for r in rows])
+    lines = sql_lib.to_csv(t).splitlines()
     assert lines[0] == ",".join(names) and len(lines) == 1 + len(rows)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -81,4 +81,4 @@ def test_sql_json_and_csv_are_byte_identical_to_the_old_cleaner() -> None:
     for r in rows:
         w.writerow(["" if v is None else json.dumps(_old_plain(v)) if isinstance(v, (list, dict)) else _old_plain(v)
                     for v in r])
-    assert catalog_lib.to_csv(t) == buf.getvalue()
+    assert sql_lib.to_csv(t) == buf.getvalue()

@@ -146,6 +146,7 @@ def sql(
 ) -> None:
     """Query a store's catalog read-only and print a table (docs/sql_examples.md has examples)."""
     from r2lpl.storage import catalog as catalog_lib
+    from r2lpl.storage import sql as sql_lib
 
     if as_csv and as_json:
         cli_common.fail("choose one of --csv and --json")
@@ -158,10 +159,10 @@ def sql(
         cli_common.console.print(f"[red]error:[/red] {escape(str(e))}", soft_wrap=True)
         raise typer.Exit(2)
     if as_csv:
-        typer.echo(catalog_lib.to_csv(result), nl=False)
+        typer.echo(sql_lib.to_csv(result), nl=False)
         return
     if as_json:
-        typer.echo(catalog_lib.to_json(result))
+        typer.echo(sql_lib.to_json(result))
         return
     table = Table(caption=f"{result.num_rows} row{'s' * (result.num_rows != 1)}"
                           + (f", first {max_rows} shown (--csv / --json print all)" if result.num_rows > max_rows else ""))

@@ -1,23 +1,17 @@
 """The DuckDB catalog of a store: runs, artifacts, stage runs, and views over the Parquet tables.
 
 ``<store>/catalog.duckdb`` holds three tables (runs, artifacts, stage_runs); every path in them
-is relative to the store root. DuckDB lets one process write a database file at a time (and
-no process read it meanwhile), so nothing here keeps the file open: each call attaches it,
-does its work and detaches it, retrying while another process holds the lock.
+is relative to the store root. Here: the tables (DDL), registration of runs, artifacts and
+stage attempts, resume's reads, queries, and the sessions that hold them together. Below it:
+`catalog_file` (the process-wide DuckDB instance, attaching the file with retry on lock, the
+readers' snapshot), `views` (the session views over the Parquet tables) and `sql` (which
+tables a user's query reads; its result as JSON or CSV).
 
-How: one in-memory DuckDB instance per process (creating an instance costs ~12 ms, attaching
-a file to a live one well under 1 ms) and a process-wide lock around every attach/detach.
-Views are session views, made each time a query session opens from the store root of that
-moment, so a store that was moved or copied whole answers at its new place, and a glob
-is re-expanded by every query, so a new round's file shows up with no re-registration.
-(A view persisted in the file would freeze an absolute path, or a path relative to the
-reader's working directory, and could not be created before the first file exists.)
-
-Readers never take the writer's lock: every write session, before it lets go of the file,
-copies the three tables into ``catalog.snapshot.duckdb`` (a new file, renamed over the old
-one), and every read-only session attaches that snapshot. A reader therefore sees the catalog
-as of the last commit before its session opened, and a session held open for an hour keeps
-the file it opened (the rename leaves it in place) while the pipeline goes on writing.
+Nothing keeps the file open: each call attaches it, does its work and detaches it. Readers
+never take the writer's lock: they attach the snapshot every write session publishes. A reader
+therefore sees the catalog as of the last commit before its session opened, and a session
+held open for an hour keeps the file it opened (the rename leaves it in place) while the
+pipeline goes on writing.
 
 A damaged Parquet file (truncated, extended, no footer) is kept out of the views with a
 warning naming it, so queries that do not need it keep working; the next run of its stage
@@ -27,54 +21,30 @@ finds the same damage by sha256 (storage.resume) and recomputes it.
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import datetime
-import functools
-import glob
-import io
 import json
 import logging
 import os
 import pathlib
-import random
-import re
-import secrets
-import socket
 import threading
-import time
 from typing import Iterator, Sequence
 
 import duckdb
 import pyarrow as pa
 
-from r2lpl import jsonable
-from r2lpl.storage import schemas, store as store_lib, views as views_lib
+from r2lpl.storage import catalog_file as file_lib
+from r2lpl.storage import processes
+from r2lpl.storage import schemas, store as store_lib
+from r2lpl.storage import sql as sql_lib
+from r2lpl.storage import views as views_lib
 
 log = logging.getLogger(__name__)
 
-CATALOG_FILE = "catalog.duckdb"
-SNAPSHOT_FILE = "catalog.snapshot.duckdb"  # what readers open: the tables as of the last commit
-ALIAS = "catalog"  # the attached file's name inside a session: `catalog.artifacts`
+ALIAS = file_lib.ALIAS
 VIEWS = tuple(schemas.SCHEMAS)
-CATALOG_TABLES = ("runs", "artifacts", "stage_runs")
 STAGE_STATUSES = ("running", "completed", "failed", "cached", "abandoned")
 DEFAULT_LOCK_TIMEOUT_S = 60.0
-_DUCKDB_CONFIG = {
-    # Only the extensions compiled into the wheel (parquet, json, icu): never download at run time.
-    "autoinstall_known_extensions": False, "autoload_known_extensions": False,
-    # No checkpoint per detach: the WAL (fsynced per commit) is folded into the file once it
-    # passes ~32 KB. A checkpoint per short session doubled the cost of a registration, and a
-    # longer WAL makes every attach replay more (measured: 16-32 KB is the sweet spot).
-    # Copy catalog.duckdb.wal along with catalog.duckdb (copying the store folder whole does).
-    "checkpoint_on_detach": "DISABLED", "checkpoint_threshold": "32KB",
-}
-_READ_STATEMENTS = ("SELECT", "EXPLAIN")  # DESCRIBE, SHOW, SUMMARIZE, FROM, VALUES parse as SELECT
-_BACKOFF_S = (0.002, 0.05)  # first and largest sleep between lock retries [s]
-# A writer that finds the file locked touches <catalog>.writer-waiting; readers hold off while
-# it is this fresh. Without it, two readers querying in a loop keep a shared lock on the file
-# almost all the time and starve the pipeline's writes (seen: 40 registrations took 38 s).
-_WRITER_WAITING_FRESH_S = 0.5
 
 _DDL = f"""
 CREATE SEQUENCE IF NOT EXISTS {ALIAS}.catalog_ids;
@@ -127,16 +97,9 @@ ALTER TABLE {ALIAS}.stage_runs ADD COLUMN IF NOT EXISTS abandoned TIMESTAMPTZ;  
 """
 
 
-class CatalogError(Exception):
-    """Anything a user can cause: the message is one line naming the thing and the fix."""
-
-
-class CatalogMissingError(CatalogError):
-    pass
-
-
-class CatalogLockedError(CatalogError):
-    pass
+# the errors callers catch; those of reaching the file are raised by catalog_file
+CatalogError, CatalogMissingError, CatalogLockedError = (
+    file_lib.CatalogError, file_lib.CatalogMissingError, file_lib.CatalogLockedError)
 
 
 class CatalogQueryError(CatalogError):
@@ -194,100 +157,9 @@ class ArtifactRecord:
 _ARTIFACT_COLUMNS = ", ".join(f.name for f in dataclasses.fields(ArtifactRow))
 
 
-# --- the process-wide engine ---------------------------------------------------------------
-
-class _Engine:
-    """One in-memory DuckDB instance and the lock that serialises its attach/detach."""
-
-    def __init__(self) -> None:
-        self.pid = os.getpid()
-        self.lock = threading.RLock()
-        self.db = duckdb.connect(":memory:", config=_DUCKDB_CONFIG)
-
-
-_engine: _Engine | None = None
-_engine_init_lock = threading.Lock()
-
-
-def _get_engine() -> _Engine:
-    global _engine, _engine_init_lock
-    if _engine is not None and _engine.pid != os.getpid():
-        # Forked child: the parent's instance and locks are not ours to touch; start afresh.
-        _engine, _engine_init_lock = None, threading.Lock()
-    if _engine is None:
-        with _engine_init_lock:
-            if _engine is None:
-                _engine = _Engine()
-    return _engine
-
-
-def _fresh(path: pathlib.Path) -> bool:
-    try:
-        return time.time() - path.stat().st_mtime < _WRITER_WAITING_FRESH_S
-    except FileNotFoundError:
-        return False
-
-
-def _is_lock_error(e: duckdb.Error) -> bool:
-    return "Could not set lock" in str(e) or "Conflicting lock" in str(e)
-
-
-def one_line(e: BaseException) -> str:
-    """A DuckDB error as one line: the message without the LINE/caret diagram."""
-    lines = [ln.strip() for ln in str(e).splitlines()]
-    out, skip = [], False
-    for ln in lines:
-        if ln.startswith("LINE "):
-            skip = True  # the next line is the caret
-            continue
-        if skip or not ln:
-            skip = False
-            continue
-        out.append(ln)
-    return " ".join(out)
-
-
-_WARNED: set[tuple[pathlib.Path, str]] = set()  # (store, damaged-file warning) given by this process
 # Attempts this process started and has not finished: (catalog file, stage_runs id) -> key.
 _OPEN_ATTEMPTS: dict[tuple[str, int], str] = {}
 _OPEN_LOCK = threading.Lock()
-
-
-def _process_start(pid: int) -> int | None:
-    """The start time of process ``pid`` in clock ticks since boot (/proc), None where unknown:
-    with the pid it names one process, though pids are reused."""
-    try:
-        stat = pathlib.Path(f"/proc/{pid}/stat").read_text()
-        return int(stat.rsplit(")", 1)[1].split()[19])
-    except (OSError, ValueError, IndexError):
-        return None
-
-
-def _this_process() -> tuple[str, int, int | None]:
-    return socket.gethostname(), os.getpid(), _process_start(os.getpid())
-
-
-def _pid_alive(pid: int, pid_start: int | None) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass  # another user's process: alive
-    now_start = _process_start(pid)
-    if pid_start is not None and now_start is not None and now_start != pid_start:
-        return False  # the pid now names another process
-    try:
-        state = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except FileNotFoundError:
-        return now_start is None  # no /proc here (alive by os.kill), or it has just exited
-    except (OSError, IndexError):
-        return True
-    return state != "Z"  # a zombie runs nothing
-
-
-def _sql_str(s: str) -> str:
-    return "'" + s.replace("'", "''") + "'"
 
 
 class Catalog:
@@ -295,8 +167,8 @@ class Catalog:
 
     def __init__(self, store_root: str | os.PathLike, lock_timeout_s: float = DEFAULT_LOCK_TIMEOUT_S):
         self.root = pathlib.Path(store_root).resolve()
-        self.path = self.root / CATALOG_FILE
-        self.snapshot_path = self.root / SNAPSHOT_FILE
+        self.path = self.root / file_lib.CATALOG_FILE
+        self.snapshot_path = self.root / file_lib.SNAPSHOT_FILE
         self.lock_timeout_s = lock_timeout_s
         self.skipped: list[str] = []  # the damaged files the last session's views left out, one line each
         self._ready = False
@@ -306,75 +178,11 @@ class Catalog:
 
     # --- sessions ----------------------------------------------------------------------------
 
-    def _attach(self, cur: duckdb.DuckDBPyConnection, read_only: bool, path: pathlib.Path | None = None) -> None:
-        """Attach the catalog file (``path``: another file under the same name) with retry on lock."""
-        if read_only and not self.path.is_file():
-            raise CatalogMissingError(f"{self.path}: no catalog here; run a pipeline stage first, or point "
-                                      "--store / R2LPL_STORE at a store folder")
-        if not read_only:
-            self.root.mkdir(parents=True, exist_ok=True)
-        path = path or self.path
-        stmt = f"ATTACH {_sql_str(str(path))} AS {ALIAS}" + (" (READ_ONLY)" if read_only else "")
-        waiting = self.path.with_name(self.path.name + ".writer-waiting")
-        deadline = time.monotonic() + self.lock_timeout_s
-        sleep_s = _BACKOFF_S[0]
-        while True:
-            if read_only and path == self.path and _fresh(waiting) and time.monotonic() < deadline:
-                time.sleep(_BACKOFF_S[0] * random.uniform(1.0, 3.0))  # a writer goes first
-                continue
-            try:
-                cur.execute(stmt)
-                if not read_only:
-                    waiting.unlink(missing_ok=True)
-                return
-            except duckdb.Error as e:
-                if not _is_lock_error(e):
-                    raise CatalogError(f"{path}: cannot open the catalog: {one_line(e)}") from e
-                if time.monotonic() >= deadline:
-                    raise CatalogLockedError(
-                        f"{self.path}: locked by another process for over {self.lock_timeout_s:.0f} s "
-                        "(a long query or a stuck writer?); retry later") from e
-                if not read_only:
-                    waiting.touch()
-            # Jitter keeps two waiting processes from retrying in lockstep.
-            time.sleep(sleep_s * random.uniform(0.5, 1.5))
-            sleep_s = min(2 * sleep_s, _BACKOFF_S[1])
+    def _attach(self, cur: duckdb.DuckDBPyConnection, read_only: bool) -> None:
+        file_lib.attach(cur, self.path, read_only, self.lock_timeout_s)
 
     def _publish(self, cur: duckdb.DuckDBPyConnection) -> None:
-        """Copy the attached catalog's tables into a new snapshot file and rename it over the old one.
-
-        Called while the catalog is attached (a writer's exclusive lock, or a reader's shared
-        one), so no commit can land between the copy and the rename: the snapshot is always a
-        state the catalog was in, and never goes back in time. A reader holding the old file
-        keeps it (the rename drops the name, not the open file).
-        """
-        tmp = self.snapshot_path.with_name(f"{SNAPSHOT_FILE}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
-        alias = "r2lpl_snapshot"
-        try:
-            cur.execute(f"ATTACH {_sql_str(str(tmp))} AS {alias}")
-            try:
-                tables = {r[0] for r in cur.execute(
-                    "SELECT table_name FROM duckdb_tables() WHERE database_name = ?", [ALIAS]).fetchall()}
-                for table in CATALOG_TABLES:
-                    if table in tables:
-                        cur.execute(f"CREATE TABLE {alias}.{table} AS FROM {ALIAS}.{table}")
-                cur.execute(f"CHECKPOINT {alias}")  # everything in the file: no WAL beside it
-            finally:
-                cur.execute(f"DETACH {alias}")
-            pathlib.Path(f"{tmp}.wal").unlink(missing_ok=True)
-            # No fsync: the snapshot is derived. After a crash a reader finds it unreadable (DuckDB
-            # checksums every block) and makes it again; the fsync would double the publish's cost.
-            os.replace(tmp, self.snapshot_path)
-        except BaseException as e:
-            tmp.unlink(missing_ok=True)
-            pathlib.Path(f"{tmp}.wal").unlink(missing_ok=True)
-            # A stale snapshot would show readers an older catalog than they think: drop it, the
-            # next reader makes a fresh one from the catalog file.
-            self.snapshot_path.unlink(missing_ok=True)
-            if not isinstance(e, Exception):
-                raise
-            log.warning("%s: could not publish the readers' snapshot (%s); readers will make one",
-                        self.snapshot_path, one_line(e))
+        file_lib.publish(cur, self.snapshot_path)
 
     def _attach_snapshot(self, cur: duckdb.DuckDBPyConnection) -> None:
         """Attach the readers' snapshot as ``catalog``; make it first if there is none (a store
@@ -390,12 +198,12 @@ class Catalog:
                     cur.execute("USE memory")
                     cur.execute(f"DETACH {ALIAS}")
             try:
-                cur.execute(f"ATTACH {_sql_str(str(self.snapshot_path))} AS {ALIAS} (READ_ONLY)")
+                cur.execute(f"ATTACH {file_lib.sql_str(str(self.snapshot_path))} AS {ALIAS} (READ_ONLY)")
                 return
             except duckdb.Error as e:
                 # Renamed away between the check and the attach, or damaged: make a new one.
                 if self.snapshot_path.is_file() and "No such file" not in str(e):
-                    log.warning("%s: unreadable (%s); making it again", self.snapshot_path, one_line(e))
+                    log.warning("%s: unreadable (%s); making it again", self.snapshot_path, file_lib.one_line(e))
                     self.snapshot_path.unlink(missing_ok=True)
         raise CatalogError(f"{self.snapshot_path}: cannot open the readers' snapshot; delete it and retry")
 
@@ -409,19 +217,19 @@ class Catalog:
         notebook session must not hold the process-wide instance's lock either). A write session
         publishes the snapshot before it detaches (``publish=False``: it wrote nothing).
         """
-        engine = _get_engine()
+        engine = file_lib.get_engine()
         lock = contextlib.nullcontext() if own_instance else engine.lock
         with lock:
-            db = duckdb.connect(":memory:", config=_DUCKDB_CONFIG) if own_instance else None
+            db = duckdb.connect(":memory:", config=file_lib.DUCKDB_CONFIG) if own_instance else None
             cur = db.cursor() if db is not None else engine.db.cursor()  # own connection: temp views, USE
             attached = False
             try:
                 if attach and read_only:
                     self._attach_snapshot(cur)
                     attached = True
-                sizes = self._registered_sizes(cur) if attached and views else {}
+                sizes = views_lib.registered_sizes(cur) if attached and views else {}
                 # A writer's views are made before it attaches: binding them reads Parquet footers.
-                self._create_views(cur, views, sizes)
+                self.skipped = views_lib.create_views(cur, self.root, views, sizes)
                 if attach and not read_only:
                     self._attach(cur, read_only)
                     attached = True
@@ -461,96 +269,6 @@ class Catalog:
 
     # --- views -------------------------------------------------------------------------------
 
-    def _table_globs(self, table: str) -> list[str]:
-        base = glob.escape(str(self.root))
-        return [f"{base}/*/round=*/*/{table}.parquet", f"{base}/*/round=*/*/{table}-*.parquet"]
-
-    def _registered_sizes(self, cur: duckdb.DuckDBPyConnection) -> dict[str, int]:
-        """Store-relative path -> registered size of every current Parquet registration."""
-        try:
-            return dict(cur.execute(f"SELECT path, arg_max(num_bytes, id) FROM {ALIAS}.artifacts "
-                                    "WHERE format = 'parquet' GROUP BY path").fetchall())
-        except duckdb.Error:  # a snapshot of a catalog that has no artifacts table yet
-            return {}
-
-    def damage(self, rel: str, registered_bytes: int | None = None) -> str | None:
-        """Why the Parquet file ``rel`` cannot be read (one line), or None when it looks whole.
-
-        Cheap enough for every file of every view (a stat and 12 bytes): the size against its
-        registration, then the magic bytes at both ends and a footer length that fits. A byte
-        altered inside a data page passes; resume's sha256 check catches it at the next run.
-        """
-        path = self.root / rel
-        try:
-            size = path.stat().st_size
-            if registered_bytes is not None and size != registered_bytes:
-                what = "truncated" if size < registered_bytes else "altered"
-                return f"{rel}: {what} ({size} bytes, registered {registered_bytes})"
-            with open(path, "rb") as f:
-                head = f.read(4)
-                if size < 12:
-                    return f"{rel}: not a Parquet file ({size} bytes)"
-                f.seek(size - 8)
-                tail = f.read(8)
-        except OSError as e:
-            return f"{rel}: unreadable ({e.strerror})"
-        footer = int.from_bytes(tail[:4], "little")
-        if head != b"PAR1" or tail[4:] != b"PAR1" or footer + 12 > size:
-            return f"{rel}: not a whole Parquet file (no footer: truncated or overwritten)"
-        return None
-
-    def view_sql(self, table: str, sizes: dict[str, int] | None = None) -> str | None:
-        """The SELECT behind view ``table`` for the store as it is now; None if it has no file yet.
-
-        Two globs, not ``<table>*``: ``memory_stats.parquet`` must not join the memory view.
-        When every file looks whole (`damage`) the view reads the globs, re-expanded by each
-        query; otherwise it lists the whole files (fixed for the session) and each damaged one
-        is logged and added to ``self.skipped``.
-        """
-        sizes = sizes or {}
-        prefix_len = len(str(self.root)) + 1
-        files, damaged = [], []
-        for g in self._table_globs(table):
-            for path in sorted(glob.iglob(g)):
-                rel = path[prefix_len:]
-                why = self.damage(rel, sizes.get(rel))
-                (damaged if why else files).append(why or path)
-        for why in damaged:
-            line = f"{why}; left out of the view {table} (the next run of its stage recomputes it)"
-            # Once per process: the pipeline's own queries make every view, each time.
-            log.log(logging.DEBUG if (self.root, line) in _WARNED else logging.WARNING, "%s", line)
-            _WARNED.add((self.root, line))
-            self.skipped.append(line)
-        if not files:
-            return None
-        sources = ([g for g in self._table_globs(table) if next(glob.iglob(g), None) is not None] if not damaged
-                   else files)
-        t = re.escape(table)
-        return (
-            f"SELECT regexp_extract(filename, '([^/]+)/round=[^/]+/[^/]+/[^/]+$', 1) AS run, "
-            f"CAST(round AS INTEGER) AS round, "
-            f"NULLIF(regexp_extract(filename, '/{t}-([^/]*)\\.parquet$', 1), '') AS shard, "
-            f"* EXCLUDE (filename, round), substr(filename, {prefix_len + 1}) AS path "
-            f"FROM read_parquet([{', '.join(_sql_str(g) for g in sources)}], hive_partitioning = true, "
-            f"union_by_name = true, filename = true)"
-        )
-
-    def _create_views(self, cur: duckdb.DuckDBPyConnection, tables: Sequence[str],
-                      sizes: dict[str, int] | None = None) -> None:
-        self.skipped = []
-        for table in tables:
-            sql = self.view_sql(table, sizes)
-            if sql is None:
-                # No file yet: an empty temp table with the view's columns, so queries still bind.
-                cur.register("_r2lpl_empty", schemas.view_schema(table).empty_table())
-                cur.execute(f"CREATE OR REPLACE TEMP TABLE {table} AS SELECT * FROM _r2lpl_empty")
-                cur.unregister("_r2lpl_empty")
-            else:
-                cur.execute(f"CREATE OR REPLACE TEMP VIEW {table} AS {sql}")
-        for name, (sql, reads) in views_lib.DERIVED_VIEWS.items():
-            if all(t in tables for t in reads):
-                cur.execute(f"CREATE OR REPLACE TEMP VIEW {name} AS {sql}")
-
     # --- queries -----------------------------------------------------------------------------
 
     def query(self, sql: str, read_only: bool = True, params: Sequence | None = None) -> pa.Table:
@@ -560,11 +278,11 @@ class Catalog:
         statement other than a query (COPY TO, ATTACH, INSERT ... would write somewhere) on top
         of attaching the file read-only.
         """
-        probe = _get_engine().db.cursor()
+        probe = file_lib.get_engine().db.cursor()
         try:
             statements = probe.extract_statements(sql)
         except duckdb.Error as e:
-            raise CatalogQueryError(f"SQL: {one_line(e)}") from None
+            raise CatalogQueryError(f"SQL: {file_lib.one_line(e)}") from None
         finally:
             probe.close()
         if not statements:
@@ -572,17 +290,17 @@ class Catalog:
         if read_only:
             for st in statements:
                 kind = st.type.name
-                if kind not in _READ_STATEMENTS:
+                if kind not in sql_lib.READ_STATEMENTS:
                     raise ReadOnlyQueryError(
                         f"read-only: {kind} statements are refused; only queries run here "
                         "(SELECT, WITH, FROM, DESCRIBE, SHOW, SUMMARIZE, EXPLAIN)")
-        names = table_names(statements)
+        names = sql_lib.table_names(statements)
         # Make only the views the query reads (none read = SHOW TABLES and the like). A reader
         # attaches the snapshot, which holds no lock a writer needs, whenever there is a catalog:
         # its registered sizes tell a truncated file from a whole one.
         wanted = views_lib.reads_of(names or ())
         views = [v for v in VIEWS if names is not None and v in wanted] or list(VIEWS)
-        attach = (names is None or len(views) == len(VIEWS) or any(t in names for t in CATALOG_TABLES)
+        attach = (names is None or len(views) == len(VIEWS) or any(t in names for t in file_lib.CATALOG_TABLES)
                   or (read_only and self.path.is_file()))
         try:
             with self._session(read_only=read_only, attach=attach, views=views) as cur:
@@ -593,7 +311,7 @@ class Catalog:
                 rel = cur.sql(statements[-1].query, params=params)
                 table = pa.table({}) if rel is None else rel.to_arrow_table()
         except duckdb.Error as e:  # bad SQL, or a view over a corrupt file
-            raise CatalogQueryError(f"SQL: {one_line(e)}") from None
+            raise CatalogQueryError(f"SQL: {file_lib.one_line(e)}") from None
         return table
 
     # --- writes ------------------------------------------------------------------------------
@@ -650,7 +368,7 @@ class Catalog:
         the time they were found (`abandon_dead`).
         """
         shard = None if shard is None else str(shard)
-        host, pid, pid_start = _this_process()
+        host, pid, pid_start = processes.this_process()
         with self._session(read_only=False) as cur:
             cur.execute("BEGIN")
             self._abandon_dead(cur, "run = ? AND round = ? AND stage = ? AND shard IS NOT DISTINCT FROM ?",
@@ -691,7 +409,7 @@ class Catalog:
 
     def _alive(self, attempt: int, host: str | None, pid: int | None, pid_start: int | None) -> bool:
         """Whether the process of a running attempt may still be running it."""
-        this_host, this_pid, _ = _this_process()
+        this_host, this_pid, _ = processes.this_process()
         if host is None or pid is None:
             return False  # written before attempts recorded their process: nobody is left to end it
         if host != this_host:
@@ -699,7 +417,7 @@ class Catalog:
         if pid == this_pid:  # ours: live only while this process has not ended or given it up
             with _OPEN_LOCK:
                 return (str(self.path), attempt) in _OPEN_ATTEMPTS
-        return _pid_alive(pid, pid_start)
+        return processes.pid_alive(pid, pid_start)
 
     def stage_finished(self, run: str, round_: int, stage: str, key: str, status: str, error: str | None = None,
                        flow_run_id: str | None = None, shard: str | int | None = None,
@@ -791,98 +509,3 @@ class Catalog:
         # One attempt may write a path twice; its last write is the one that counts.
         by_path = {r.path: r for r in rows}
         return int(attempt), list(by_path.values()), latest
-
-
-def table_names(statements: Sequence[duckdb.Statement]) -> set[str] | None:
-    """The lower-case names of the tables and views ``statements`` read, without catalog or schema
-    (names in string literals or comments, and CTE names, are not among them); None where DuckDB
-    cannot tell, or for a statement that is not a query (the caller then attaches everything)."""
-    names: set[str] = set()
-    for st in statements:
-        found = _statement_table_names(st.query) if st.type.name in _READ_STATEMENTS else None
-        if found is None:  # USE, SET, ...: their effect on name resolution is not in the names
-            return None
-        names |= found
-    return names
-
-
-@functools.lru_cache(maxsize=1024)  # a reader repeats its queries (the report, a notebook's loop)
-def _statement_table_names(sql: str) -> frozenset[str] | None:
-    with contextlib.closing(_get_engine().db.cursor()) as cur:
-        try:
-            found = duckdb.get_table_names(sql, connection=cur)
-        except duckdb.Error:
-            # get_table_names binds the statement over placeholder tables, which DuckDB cannot do
-            # for a prepared parameter ($run) or a USING join (2.0: "Unexpected prepared
-            # parameter", "Column ... does not exist on left side of join"): read the parse tree.
-            found = _parsed_table_names(cur, sql)
-    return None if found is None else frozenset(n.lower() for n in found)
-
-
-def _parsed_table_names(cur: duckdb.DuckDBPyConnection, sql: str) -> set[str] | None:
-    """The tables one SELECT statement reads, from its parse tree (``json_serialize_sql``: parsed,
-    never bound); a name that a CTE in scope defines is the CTE. None for other statements."""
-    try:
-        tree = json.loads(cur.execute("SELECT json_serialize_sql($sql)", {"sql": sql}).fetchall()[0][0])
-    except duckdb.Error:
-        return None
-    if tree.get("error"):
-        return None  # "Only SELECT statements can be serialized" (EXPLAIN, PIVOT, ...)
-    found: set[str] = set()
-
-    def walk(node: object, ctes: frozenset[str]) -> None:
-        if isinstance(node, list):
-            for v in node:
-                walk(v, ctes)
-            return
-        if not isinstance(node, dict):
-            return
-        if node.get("cte_map"):
-            ctes = ctes | {e["key"].lower() for e in node["cte_map"].get("map", [])}
-        if node.get("type") in ("BASE_TABLE", "SHOW_REF") and node.get("table_name"):
-            name = node["table_name"].strip('"')
-            if node.get("schema_name") or node.get("catalog_name") or name.lower() not in ctes:
-                found.add(name)
-        for v in node.values():
-            walk(v, ctes)
-
-    walk(tree.get("statements", []), frozenset())
-    return found
-
-
-# --- output formats for `r2lpl sql` ---------------------------------------------------------
-
-def _plain(value: object) -> object:
-    """A JSON-ready value: NaN/inf become null (JSON has no NaN), times ISO 8601, others their str.
-    (Dict keys stay as they are: Arrow's rows and structs have str keys.)"""
-    return jsonable.nan_to_null(value, _plain_leaf)
-
-
-def _plain_leaf(value: object) -> object:
-    if isinstance(value, (str, int, bool)) or value is None:
-        return value
-    if isinstance(value, (datetime.datetime, datetime.date, datetime.time)):
-        return value.isoformat()
-    return str(value)
-
-
-def _rows(table: pa.Table) -> Iterator[tuple]:
-    # Column-wise: a join can return two columns of one name, which row dicts would merge.
-    return zip(*(col.to_pylist() for col in table.columns))
-
-
-def to_json(table: pa.Table) -> str:
-    """A JSON array of row objects."""
-    names = table.column_names
-    return json.dumps([{k: _plain(v) for k, v in zip(names, row)} for row in _rows(table)])
-
-
-def to_csv(table: pa.Table) -> str:
-    """RFC 4180 CSV with a header; lists and structs as JSON, NULL as the empty field."""
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(table.column_names)
-    for row in _rows(table):
-        writer.writerow(["" if v is None else json.dumps(_plain(v)) if isinstance(v, (list, dict)) else _plain(v)
-                         for v in row])
-    return buf.getvalue()

@@ -1,5 +1,14 @@
-"""Views over the catalog's Parquet views, SQL only (made by `catalog.Catalog` in every session
-whose views include all the ones a derived view reads; a query naming it gets them).
+"""The catalog's views, made afresh by every `catalog.Catalog` session: one per Parquet table
+over the store's files (`view_sql`: a run / round / shard column from each file's path; a
+damaged file left out with a warning, `damage`), and views derived from those in SQL
+(`DERIVED_VIEWS`, made in every session whose views include all the ones they read; a query
+naming one gets them).
+
+Views are session views, made each time a query session opens from the store root of that
+moment, so a store that was moved or copied whole answers at its new place, and a glob
+is re-expanded by every query, so a new round's file shows up with no re-registration.
+(A view persisted in the file would freeze an absolute path, or a path relative to the
+reader's working directory, and could not be created before the first file exists.)
 
 ``round_diagnostics`` (issue 19): per run and round, what shows a round collapsing before its
 scores do — teacher concentration of the kept targets (the most frequent teacher's share and
@@ -10,9 +19,19 @@ distance before and after training, held-out top-1).
 
 from __future__ import annotations
 
-from typing import Iterable
+import glob
+import logging
+import pathlib
+import re
+from typing import Iterable, Sequence
 
+import duckdb
+
+from r2lpl.storage import catalog_file as file_lib
 from r2lpl.storage import schemas
+
+log = logging.getLogger("r2lpl.storage.catalog")  # one log for all the catalog's warnings
+_WARNED: set[tuple[pathlib.Path, str]] = set()  # (store, damaged-file warning) given by this process
 
 _COUNTS = ", ".join(
     [f"count(*) FILTER (NOT discarded AND state_class = '{c}') AS kept_{c}" for c in schemas.STATE_CLASSES]
@@ -46,3 +65,103 @@ def reads_of(names: Iterable[str]) -> set[str]:
     """``names`` plus every view the derived views among them read."""
     names = set(names)
     return names | {t for d, (_, reads) in DERIVED_VIEWS.items() if d in names for t in reads}
+
+
+# --- the views over the Parquet tables ------------------------------------------------------
+
+def table_globs(root: pathlib.Path, table: str) -> list[str]:
+    """The globs of a table's Parquet files under a store root: every run, round and stage."""
+    base = glob.escape(str(root))
+    return [f"{base}/*/round=*/*/{table}.parquet", f"{base}/*/round=*/*/{table}-*.parquet"]
+
+def registered_sizes(cur: duckdb.DuckDBPyConnection) -> dict[str, int]:
+    """Store-relative path -> registered size of every current Parquet registration."""
+    try:
+        return dict(cur.execute(f"SELECT path, arg_max(num_bytes, id) FROM {file_lib.ALIAS}.artifacts "
+                                "WHERE format = 'parquet' GROUP BY path").fetchall())
+    except duckdb.Error:  # a snapshot of a catalog that has no artifacts table yet
+        return {}
+
+def damage(root: pathlib.Path, rel: str, registered_bytes: int | None = None) -> str | None:
+    """Why the Parquet file ``rel`` cannot be read (one line), or None when it looks whole.
+
+    Cheap enough for every file of every view (a stat and 12 bytes): the size against its
+    registration, then the magic bytes at both ends and a footer length that fits. A byte
+    altered inside a data page passes; resume's sha256 check catches it at the next run.
+    """
+    path = root / rel
+    try:
+        size = path.stat().st_size
+        if registered_bytes is not None and size != registered_bytes:
+            what = "truncated" if size < registered_bytes else "altered"
+            return f"{rel}: {what} ({size} bytes, registered {registered_bytes})"
+        with open(path, "rb") as f:
+            head = f.read(4)
+            if size < 12:
+                return f"{rel}: not a Parquet file ({size} bytes)"
+            f.seek(size - 8)
+            tail = f.read(8)
+    except OSError as e:
+        return f"{rel}: unreadable ({e.strerror})"
+    footer = int.from_bytes(tail[:4], "little")
+    if head != b"PAR1" or tail[4:] != b"PAR1" or footer + 12 > size:
+        return f"{rel}: not a whole Parquet file (no footer: truncated or overwritten)"
+    return None
+
+def view_sql(root: pathlib.Path, table: str, sizes: dict[str, int] | None = None,
+             skipped: list[str] | None = None) -> str | None:
+    """The SELECT behind view ``table`` for the store at ``root`` as it is now; None if it has no file yet.
+
+    Two globs, not ``<table>*``: ``memory_stats.parquet`` must not join the memory view.
+    When every file looks whole (`damage`) the view reads the globs, re-expanded by each
+    query; otherwise it lists the whole files (fixed for the session) and each damaged one
+    is logged and added to ``skipped``.
+    """
+    sizes = sizes or {}
+    prefix_len = len(str(root)) + 1
+    files, damaged = [], []
+    for g in table_globs(root, table):
+        for path in sorted(glob.iglob(g)):
+            rel = path[prefix_len:]
+            why = damage(root, rel, sizes.get(rel))
+            (damaged if why else files).append(why or path)
+    for why in damaged:
+        line = f"{why}; left out of the view {table} (the next run of its stage recomputes it)"
+        # Once per process: the pipeline's own queries make every view, each time.
+        log.log(logging.DEBUG if (root, line) in _WARNED else logging.WARNING, "%s", line)
+        _WARNED.add((root, line))
+        if skipped is not None:
+            skipped.append(line)
+    if not files:
+        return None
+    sources = ([g for g in table_globs(root, table) if next(glob.iglob(g), None) is not None] if not damaged
+               else files)
+    t = re.escape(table)
+    return (
+        f"SELECT regexp_extract(filename, '([^/]+)/round=[^/]+/[^/]+/[^/]+$', 1) AS run, "
+        f"CAST(round AS INTEGER) AS round, "
+        f"NULLIF(regexp_extract(filename, '/{t}-([^/]*)\\.parquet$', 1), '') AS shard, "
+        f"* EXCLUDE (filename, round), substr(filename, {prefix_len + 1}) AS path "
+        f"FROM read_parquet([{', '.join(file_lib.sql_str(g) for g in sources)}], hive_partitioning = true, "
+        f"union_by_name = true, filename = true)"
+    )
+
+def create_views(cur: duckdb.DuckDBPyConnection, root: pathlib.Path, tables: Sequence[str],
+                 sizes: dict[str, int] | None = None) -> list[str]:
+    """Make the session views ``tables`` over the store at ``root`` (an empty table where no
+    file exists yet), and the derived views whose inputs are among them; returns the damaged
+    files left out, one line each."""
+    skipped: list[str] = []
+    for table in tables:
+        sql = view_sql(root, table, sizes, skipped)
+        if sql is None:
+            # No file yet: an empty temp table with the view's columns, so queries still bind.
+            cur.register("_r2lpl_empty", schemas.view_schema(table).empty_table())
+            cur.execute(f"CREATE OR REPLACE TEMP TABLE {table} AS SELECT * FROM _r2lpl_empty")
+            cur.unregister("_r2lpl_empty")
+        else:
+            cur.execute(f"CREATE OR REPLACE TEMP VIEW {table} AS {sql}")
+    for name, (sql, reads) in DERIVED_VIEWS.items():
+        if all(t in tables for t in reads):
+            cur.execute(f"CREATE OR REPLACE TEMP VIEW {name} AS {sql}")
+    return skipped

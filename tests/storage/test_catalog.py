@@ -14,6 +14,7 @@ import pyarrow as pa
 import pytest
 
 from r2lpl.storage import catalog as catalog_lib, schemas, store as store_lib
+from r2lpl.storage import sql as sql_lib
 
 
 def _mined(n: int, step0: int = 0) -> pa.Table:
@@ -220,7 +221,7 @@ def test_a_lock_held_too_long_is_one_clear_error(tmp_path) -> None:
 
 def test_table_names_ignore_literals_comments_and_cte_names() -> None:
     def names(sql: str):
-        return catalog_lib.table_names(duckdb.connect().extract_statements(sql))
+        return sql_lib.table_names(duckdb.connect().extract_statements(sql))
 
     assert names("SELECT * FROM mined_frames WHERE primary_reason <> 'runs' -- artifacts") == {"mined_frames"}
     assert names("/* stage_runs */ WITH runs AS (SELECT 1 AS x) SELECT * FROM runs, Targets") == {"targets"}
