@@ -22,6 +22,7 @@ import scipy.spatial
 from r2lpl.sim import controller as controller_lib
 from r2lpl.sim import geometry
 from r2lpl.sim import maps as maps_lib
+from r2lpl.sim import metric_maps
 from r2lpl.sim import planners as planners_lib
 from r2lpl.sim import types
 
@@ -323,7 +324,7 @@ def _lanes(obs: planners_lib.Observation, cfg: FeatureConfig, ego_pose: np.ndarr
         heading[i, :k] = pieces.heading[top]
         lane[i, :k] = pieces.lane[top]
         route[i, :k] = np.isin(pieces.lane[top], _route_lanes(obs, i))
-        limit[i, :k] = maps_lib.metric_speed_limit(road)[pieces.lane[top]]
+        limit[i, :k] = metric_maps.metric_speed_limit(road)[pieces.lane[top]]
         connector[i, :k] = road.is_connector[pieces.lane[top]]
     valid = lane >= 0
     x, y = _points_to_ego(pts[..., 0], pts[..., 1], ego_pose)

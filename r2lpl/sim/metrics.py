@@ -16,7 +16,7 @@ Arrays are batch-first (B scenarios, T steps); only steps where ``ego.valid`` is
 (the simulated steps), and a drive is taken as its window from the first to the last of them.
 
 Differences from the nuPlan devkit (our map model has no route-object tracking):
-- lanes at a point come from the lane surfaces (`maps.MetricLaneGrid`); the centre's lane is
+- lanes at a point come from the lane surfaces (`metric_maps.MetricLaneGrid`); the centre's lane is
   the containing lane closest in heading and offset, not the devkit's "stay on the previous
   lane while it still contains the point";
 - "in multiple lanes or off the drivable area": not every corner inside a lane containing
@@ -43,7 +43,7 @@ import functools
 import numpy as np
 import scipy.signal
 
-from r2lpl.sim import collisions, geometry, maps, types
+from r2lpl.sim import collisions, geometry, maps, metric_maps, types
 
 METRIC_NAMES = (
     "no_ego_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
@@ -244,11 +244,11 @@ def lane_context(road: maps.RoadMap, x, y, heading, length, width, centre_lanes:
     `ego_map_signals`.
     """
     corners = geometry.box_corners(x, y, heading, length, width)  # (P, 4, 2)
-    corner_lanes = maps.metric_lane_grid(road).hits(corners, lanes_only=True).lane
+    corner_lanes = metric_maps.metric_lane_grid(road).hits(corners, lanes_only=True).lane
     off = corner_lanes_off_one_lane(road, corner_lanes, centre_lanes, centre_lane)
-    if maps.has_intersection_areas(road):
+    if metric_maps.has_intersection_areas(road):
         r = types.EGO.rear_axle_to_center_m
-        junction = maps.in_intersection(road, np.stack([x - r * np.cos(heading), y - r * np.sin(heading)], -1))
+        junction = metric_maps.in_intersection(road, np.stack([x - r * np.cos(heading), y - r * np.sin(heading)], -1))
     else:
         junction = (centre_lane >= 0) & road.is_connector[np.maximum(centre_lane, 0)]
     return off, junction
@@ -266,7 +266,7 @@ def ego_map_signals(road: maps.RoadMap, x, y, heading, length, width, context: b
     0.3 m out get the bound (centre distance + radius) instead of the corners' distance: the
     same drivable-area verdict, fewer lookups.
     """
-    hits = maps.metric_lane_grid(road).hits(np.stack([x, y], -1))
+    hits = metric_maps.metric_lane_grid(road).hits(np.stack([x, y], -1))
     lane, s, _, lateral = hits.best(heading)
     if exact_off_road:
         off_road = road.distance_to_drivable(geometry.box_corners(x, y, heading, length, width)).max(-1)
@@ -276,7 +276,7 @@ def ego_map_signals(road: maps.RoadMap, x, y, heading, length, width, context: b
         corners = geometry.box_corners(x[k], y[k], heading[k], length[k], width[k])
         off_road[k] = road.distance_to_drivable(corners).max(-1)
     out = {"lane": lane, "s": s, "lateral": lateral, "centre_lanes": hits.lane, "off_road_m": off_road,
-           "speed_limit": np.where(lane >= 0, maps.metric_speed_limit(road)[np.maximum(lane, 0)], np.nan)}
+           "speed_limit": np.where(lane >= 0, metric_maps.metric_speed_limit(road)[np.maximum(lane, 0)], np.nan)}
     if context:
         out["off_one_lane"], out["in_intersection"] = lane_context(road, x, y, heading, length, width,
                                                                    hits.lane, lane)

@@ -49,7 +49,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from r2lpl.sim import collisions, geometry, idm as idm_lib, maps, metrics, paths as paths_lib
+from r2lpl.sim import collisions, geometry, idm as idm_lib, maps, metric_maps, metrics, paths as paths_lib
 from r2lpl.sim import planners, scorer, types
 from r2lpl.sim import controller as controller_lib
 
@@ -136,7 +136,7 @@ def proposal_paths(road_maps: list[maps.RoadMap], routes: list[maps.ReferencePat
     for road, ref in zip(road_maps, routes):
         chain = paths_lib.route_chain(road, ref, spacing_m)
         chains.append(dataclasses.replace(chain, speed_limit_mps=np.where(
-            chain.lane >= 0, maps.metric_speed_limit(road)[np.maximum(chain.lane, 0)], np.nan)))
+            chain.lane >= 0, metric_maps.metric_speed_limit(road)[np.maximum(chain.lane, 0)], np.nan)))
     shifted = [offset_chain(c, off, spacing_m) for c in chains for off in offsets_m]
     return tuple(paths_lib.paths_on_chains(c, np.arange(len(c)), np.zeros(len(c)), np.full(len(c), np.inf),
                                            spacing_m) for c in (chains, shifted))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from r2lpl.sim import maps, types
+from r2lpl.sim import maps, metric_maps, types
 
 from scenes import straight_map
 
@@ -101,7 +101,7 @@ def test_metric_lane_hits_and_best_lane_agree_with_lane_candidates_and_assign_la
     lo, hi = road.seg_start.min(0), road.seg_start.max(0)
     xy = rng.uniform(lo, hi, (20000, 2))
     heading = rng.uniform(-np.pi, np.pi, len(xy))
-    hits = maps.metric_lane_grid(road).hits(xy)
+    hits = metric_maps.metric_lane_grid(road).hits(xy)
     cand = road.lane_candidates(xy)
     for k in range(len(xy)):
         ours = set(hits.lane[k][hits.lane[k] >= 0].tolist())

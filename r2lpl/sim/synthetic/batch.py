@@ -15,6 +15,7 @@ import numpy as np
 
 from r2lpl.sim import geometry
 from r2lpl.sim import maps as maps_lib
+from r2lpl.sim import metric_maps
 from r2lpl.sim import paths as paths_lib
 from r2lpl.sim import types
 from r2lpl.sim.synthetic import conflicts as conflicts_lib
@@ -38,7 +39,7 @@ def _build_path(road: maps_lib.RoadMap, spec) -> tuple:
     change = np.r_[0, np.flatnonzero(np.diff(ref.lane_index) != 0) + 1]
     for i in change:
         starts.setdefault(int(ref.lane_index[i]), float(ref.s[i]))
-    limit = maps_lib.metric_speed_limit(road)[single.lane]
+    limit = metric_maps.metric_speed_limit(road)[single.lane]
     limit = np.where(np.isfinite(limit) & (limit > 0), limit, 10.0)
     allow = limit.astype(np.float64).copy()
     for k in range(len(allow) - 2, -1, -1):  # slow in time for a lower limit ahead

@@ -19,6 +19,7 @@ import numpy as np
 from r2lpl.sim import agents as agents_lib
 from r2lpl.sim import geometry
 from r2lpl.sim import maps as maps_lib
+from r2lpl.sim import metric_maps
 from r2lpl.sim import types
 from r2lpl.sim.synthetic import intersections, layouts
 from r2lpl.sim.synthetic import traffic as tr
@@ -425,7 +426,7 @@ def settle_speeds(b: WorldBuilder, vehicles: list[tr.VehicleSpec], lights: dict[
 def _limit_at(b: WorldBuilder, path: int, s: float) -> float:
     ref = b.reference(path)
     i = int(np.clip(np.searchsorted(ref.s, s), 0, len(ref.s) - 1))
-    lim = maps_lib.metric_speed_limit(b.road)[ref.lane_index[i]]
+    lim = metric_maps.metric_speed_limit(b.road)[ref.lane_index[i]]
     return float(lim) if np.isfinite(lim) and lim > 0 else 10.0
 
 

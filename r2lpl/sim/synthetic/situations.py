@@ -16,6 +16,7 @@ import shapely
 
 from r2lpl.sim import geometry
 from r2lpl.sim import maps as maps_lib
+from r2lpl.sim import metric_maps
 from r2lpl.sim import types
 
 LANE_HALF_WIDTH_M = 1.8  # [m] lateral offset from the ego's along the route: same lane
@@ -86,7 +87,7 @@ class Drive:
         return np.convolve(self.speed * yaw_rate, k, mode="same")[2:-2] if len(self.speed) > 5 else np.zeros(1)
 
     def in_junction(self) -> np.ndarray:
-        return maps_lib.in_intersection(self.road, self.xy)
+        return metric_maps.in_intersection(self.road, self.xy)
 
 
 # ------------------------------------------------------------------------------ the 14 types

@@ -26,7 +26,7 @@ import typing
 from typing import Callable, Literal
 
 from r2lpl import parallel
-from r2lpl.sim import maps as maps_lib
+from r2lpl.sim import metric_maps
 from r2lpl.sim import types
 from r2lpl.sim.synthetic import catalog as catalog_lib
 from r2lpl.sim.synthetic import world
@@ -161,8 +161,8 @@ def build_maps(catalog_seeds: tuple[int, ...], workers: int = 1) -> None:
         world._ENTRIES.update(zip(keys, entries))
     for key in keys:
         entry = world.map_entry(*key)
-        maps_lib.metric_lane_grid(entry.road)  # lazily built caches, before workers fork
-        maps_lib.metric_speed_limit(entry.road)
+        metric_maps.metric_lane_grid(entry.road)  # lazily built caches, before workers fork
+        metric_maps.metric_speed_limit(entry.road)
 
 
 def _build_entry(key: tuple[int, str]):
