@@ -26,7 +26,7 @@ import functools
 import numpy as np
 from scipy.linalg import lapack
 
-from r2lpl.sim import kernels, types
+from r2lpl.sim import plan_kernels, types
 
 _TIME_TOL_S = 1e-6  # [s] times closer than this are equal
 LOG_DT_S = 0.1  # [s] nuPlan's log and simulation step (METRICS.md)
@@ -404,7 +404,7 @@ def track_fixed_plans(state, grid_poses, dt: float, lqr_cfg: LQRConfig = LQRConf
     velocity and curvature are fitted once over the whole plan and sliced at every step (the
     windows held at the plan's end), instead of `track`'s refit of the remaining plan per step.
     Needs dt = the LQR discretisation (0.1 s). ``compiled``: the step loop as one compiled pass
-    (`kernels.track_fixed_plans`, ~10x faster); False: `lqr_law` and `bicycle_step` over the batch.
+    (`plan_kernels.track_fixed_plans`, ~10x faster); False: `lqr_law` and `bicycle_step` over the batch.
     The two agree to rounding (sums in another order): within 1e-9 m over 4 s (tested).
     """
     assert abs(lqr_cfg.discretization_time_s - dt) < 1e-9, "the one-fit tracker needs dt = LQR discretisation"
@@ -417,7 +417,7 @@ def track_fixed_plans(state, grid_poses, dt: float, lqr_cfg: LQRConfig = LQRConf
     horizon = lqr_cfg.tracking_horizon
     if compiled:
         (q_v,), (r_a,), (r_s,) = lqr_cfg.q_longitudinal, lqr_cfg.r_longitudinal, lqr_cfg.r_lateral
-        kernels.track_fixed_plans(
+        plan_kernels.track_fixed_plans(
             np.ascontiguousarray(state), np.ascontiguousarray(ref), np.ascontiguousarray(velocity),
             np.ascontiguousarray(curvature), horizon, lqr_cfg.discretization_time_s, q_v, r_a,
             np.asarray(lqr_cfg.q_lateral, dtype=np.float64), r_s, lqr_cfg.wheel_base_m, lqr_cfg.stopping_velocity_m_s,

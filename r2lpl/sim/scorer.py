@@ -33,7 +33,7 @@ import dataclasses
 
 import numpy as np
 
-from r2lpl.sim import collisions, geometry, kernels, maps, metrics, types
+from r2lpl.sim import collisions, geometry, maps, metrics, plan_kernels, types
 from r2lpl.sim import controller as controller_lib
 
 PROGRESS_NORMALISERS = ("expert", "best")
@@ -295,7 +295,7 @@ def following_penalty(ego: collisions.EgoBoxes, objects: collisions.ObjectBoxes,
     U the metres of unsafe progress: per step, with the nearest vehicle or bicycle ahead on the
     candidate's corridor (centre ahead along the ego heading, lateral offset within the half
     widths) slower than the ego and a bumper-to-bumper gap below 3 m + 1 s x ego speed, the
-    metres the ego closes on it, (v_ego - v_lead) dt (`kernels.unsafe_following_m`)."""
+    metres the ego closes on it, (v_ego - v_lead) dt (`plan_kernels.unsafe_following_m`)."""
     # lead candidates: vehicles and bicycles that some candidate can have within its safe gap
     reach = (cfg.following_min_gap_m + cfg.following_headway_s * np.abs(ego.speed) + ego.radius).max(0)  # (T,)
     reach = reach[None] + geometry.bounding_radius(objects.length[0], objects.width[0])  # (N, T)
@@ -307,7 +307,7 @@ def following_penalty(ego: collisions.EgoBoxes, objects: collisions.ObjectBoxes,
     if len(k):
         o = [np.ascontiguousarray(getattr(objects, f)[0, k])
              for f in ("x", "y", "vx", "vy", "length", "width", "valid")]
-        kernels.unsafe_following_m(ego.x, ego.y, ego.heading, ego.speed, ego.length, ego.width, ego.valid, *o,
+        plan_kernels.unsafe_following_m(ego.x, ego.y, ego.heading, ego.speed, ego.length, ego.width, ego.valid, *o,
                                    cfg.following_min_gap_m, cfg.following_headway_s, cfg.dt, unsafe)
     excess = np.maximum(0.0, unsafe - cfg.following_tolerance_m)
     return np.maximum(cfg.following_floor, np.exp(-cfg.following_rate_per_m * excess))

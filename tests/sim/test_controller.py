@@ -374,7 +374,7 @@ def test_initial_state_from_track_recovers_the_logs_kinematics():
 
 
 def test_the_compiled_fixed_plan_tracker_matches_the_array_code() -> None:
-    """kernels.track_fixed_plans against lqr_law + bicycle_step over the batch: random curved plans
+    """plan_kernels.track_fixed_plans against lqr_law + bicycle_step over the batch: random curved plans
     (some stopping, some from standstill), 40 steps; equal to rounding (1e-9 m, rad, m/s)."""
     rng = np.random.default_rng(3)
     num, steps, dt = 64, 40, 0.1
