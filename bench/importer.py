@@ -1,4 +1,4 @@
-"""Lane-graph inference of the importers (sim/importers/common.py: successors from endpoint
+"""Lane-graph inference of the importers (sim/importers/lanes.py: successors from endpoint
 proximity, same-direction neighbours, roadblocks), as a ScenarioNet log without a stored graph
 runs it, on synthetic city grids of --sizes lanes: ``ms`` per size (median wall time of
 --repeats) and ``growth_exponent``, the slope of log time over log lanes (goal: <= 1.3, and 4000
@@ -25,7 +25,7 @@ _common.single_core()
 import numpy as np  # noqa: E402
 
 from r2lpl.sim import types  # noqa: E402
-from r2lpl.sim.importers import common  # noqa: E402
+from r2lpl.sim.importers import lanes as lanes_lib  # noqa: E402
 
 BLOCK_M = 100.0  # [m] road spacing
 LANE_PIECE_M = 50.0  # [m] length of one lane
@@ -54,7 +54,7 @@ def grid_lanes(num: int) -> list[types.Lane]:
 
 
 def infer(lanes: list[types.Lane]) -> list[types.Lane]:
-    return common.assign_roadblocks(common.infer_neighbours(common.infer_lane_graph(lanes)))
+    return lanes_lib.assign_roadblocks(lanes_lib.infer_neighbours(lanes_lib.infer_lane_graph(lanes)))
 
 
 def main() -> None:

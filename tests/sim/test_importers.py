@@ -13,6 +13,8 @@ import pytest
 
 from r2lpl.sim import types
 from r2lpl.sim.importers import av2, common, scenarionet
+from r2lpl.sim.importers import lanes as lanes_lib
+from r2lpl.sim.importers import tracks as tracks_lib
 
 import importer_fixtures as fx
 
@@ -43,7 +45,7 @@ def real_set(request):
 
 
 def _min_distance(points: np.ndarray, lanes: list[types.Lane]) -> np.ndarray:
-    return np.min([common.project_to_polyline(points, ln.centerline)[0] for ln in lanes], axis=0)
+    return np.min([lanes_lib.project_to_polyline(points, ln.centerline)[0] for ln in lanes], axis=0)
 
 
 # ------------------------------------------------------------------ real sample logs
@@ -100,7 +102,7 @@ def test_real_box_headings_agree_with_their_motion(real_set):
         if moving.sum() < 20:
             continue
         motion = np.arctan2(s.tracks.vy[moving], s.tracks.vx[moving])
-        assert np.median(common.angle_diff(motion, s.tracks.heading[moving])) < 0.1, s.scenario_id
+        assert np.median(lanes_lib.angle_diff(motion, s.tracks.heading[moving])) < 0.1, s.scenario_id
 
 
 def test_real_metadata_keeps_source_paths_ids_and_licence(real_set):
@@ -354,21 +356,21 @@ def test_restricted_load_names_a_truncated_file(tmp_path):
 def test_mid_line_of_unequal_boundaries_is_resampled_by_arc_length():
     left = np.array([[0.0, 2.0], [10.0, 2.0]])
     right = np.array([[0.0, -2.0], [3.0, -2.0], [4.0, -2.0], [10.0, -2.0]])
-    mid = common.mid_line(left, right)
+    mid = lanes_lib.mid_line(left, right)
     np.testing.assert_allclose(mid[:, 1], 0.0, atol=1e-12)
     np.testing.assert_allclose(mid[[0, -1], 0], [0.0, 10.0])
 
 
 def test_lane_graph_inference_needs_nearby_ends_and_agreeing_headings():
     mk = lambda i, pts: types.Lane(i, "lane", "", np.array(pts, float), np.zeros((0, 2)), np.zeros((0, 2)))  # noqa: E731
-    lanes = common.infer_lane_graph([mk("a", [[0, 0], [10, 0]]), mk("b", [[11, 0], [20, 0]]),
+    lanes = lanes_lib.infer_lane_graph([mk("a", [[0, 0], [10, 0]]), mk("b", [[11, 0], [20, 0]]),
                                      mk("c", [[10, 0.5], [10, 10]]), mk("d", [[13, 0], [20, 0]])])
     assert lanes[0].successors == ["b"] and lanes[1].predecessors == ["a"]
 
 
 def test_neighbours_are_parallel_same_direction_lanes_a_lane_width_aside():
     mk = lambda i, pts: types.Lane(i, "lane", "", np.array(pts, float), np.zeros((0, 2)), np.zeros((0, 2)))  # noqa: E731
-    lanes = common.assign_roadblocks(common.infer_neighbours([
+    lanes = lanes_lib.assign_roadblocks(lanes_lib.infer_neighbours([
         mk("mid", [[0, 0], [30, 0]]), mk("left", [[0, 3.5], [30, 3.5]]),
         mk("oncoming", [[30, -3.5], [0, -3.5]])]))
     assert (lanes[0].left_neighbor, lanes[0].right_neighbor) == ("left", None)
@@ -382,15 +384,15 @@ def test_route_follows_the_drive_and_bridges_skipped_lanes_along_successors():
     lanes = [mk("a", [[0, 0], [20, 0]], ["b", "turn"]), mk("b", [[20, 0], [20.5, 0]], ["c"]),
              mk("c", [[20.5, 0], [60, 0]]), mk("turn", [[20, 0], [30, 10]]), mk("back", [[60, 0.5], [0, 0.5]])]
     xy = np.stack([np.linspace(1, 55, 30), np.zeros(30)], -1)  # no pose is nearest to the short "b"
-    assert common.route_from_ego(lanes, xy, np.zeros(30)) == ["a", "b", "c"]
-    assert common._bridge_gaps(["a", "c"], {ln.lane_id: ln for ln in lanes}) == ["a", "b", "c"]
+    assert lanes_lib.route_from_ego(lanes, xy, np.zeros(30)) == ["a", "b", "c"]
+    assert lanes_lib._bridge_gaps(["a", "c"], {ln.lane_id: ln for ln in lanes}) == ["a", "b", "c"]
 
 
 def test_velocity_from_positions_recovers_constant_velocity_per_valid_run():
     t = np.arange(30) * 0.1
     valid = np.ones(30, bool)
     valid[12] = False
-    vx, vy = common.velocity_from_positions(3.0 * t, -1.0 * t, valid)
+    vx, vy = tracks_lib.velocity_from_positions(3.0 * t, -1.0 * t, valid)
     np.testing.assert_allclose(vx[valid], 3.0, atol=1e-9)
     np.testing.assert_allclose(vy[valid], -1.0, atol=1e-9)
 
@@ -398,12 +400,12 @@ def test_velocity_from_positions_recovers_constant_velocity_per_valid_run():
 def test_ego_position_jumps_flag_a_teleporting_step_only():
     xy = np.stack([np.arange(40) * 0.8, np.zeros(40)], -1)  # 8 m/s
     xy[30:] += [1.0, 0.0]  # a 1 m jump between steps 29 and 30
-    assert common.ego_position_jumps(xy, np.zeros(40)).tolist() == [30]
+    assert tracks_lib.ego_position_jumps(xy, np.zeros(40)).tolist() == [30]
 
 
 def test_interpolate_to_grid_leaves_long_gaps_invalid():
     t_src = np.array([0.0, 0.1, 0.2, 0.9, 1.0])
-    values, valid = common.interpolate_to_grid(t_src, t_src[:, None] * 2.0, np.arange(11) * 0.1)
+    values, valid = tracks_lib.interpolate_to_grid(t_src, t_src[:, None] * 2.0, np.arange(11) * 0.1)
     assert valid.tolist() == [True] * 3 + [False] * 6 + [True] * 2
     np.testing.assert_allclose(values[valid, 0], 2.0 * np.arange(11)[valid] * 0.1)
 
@@ -421,7 +423,7 @@ def test_smooth_poses_removes_along_track_jitter_and_keeps_the_drive():
     jitter = np.random.default_rng(0).normal(0.0, 0.04, len(t))  # 4 cm along the track, as nuScenes
     x, y = true_x + jitter * np.cos(true_h), true_y + jitter * np.sin(true_h)
     assert _second_difference_accel(x, y).max() > 15.0  # what comfort would see raw
-    sx, sy, sh = common.smooth_poses(x, y, true_h, np.ones(len(t), bool), window_s=3.0)
+    sx, sy, sh = tracks_lib.smooth_poses(x, y, true_h, np.ones(len(t), bool), window_s=3.0)
     # 1 m/s^2 along the arc plus v^2 / R across it, up to 6.25 m/s^2 at 25 m/s
     expect = np.hypot(1.0, (5.0 + t[1:-1]) ** 2 / 100.0)
     assert np.abs(_second_difference_accel(sx, sy) - expect).max() < 1.0
@@ -434,10 +436,10 @@ def test_smooth_poses_fits_each_valid_run_alone_and_zero_window_returns_the_inpu
     x = np.r_[np.zeros(40), np.full(40, 100.0)]  # two runs 100 m apart, split by an invalid step
     valid = np.ones(80, bool)
     valid[40] = False
-    sx, _, _ = common.smooth_poses(x, np.zeros(80), np.zeros(80), valid, window_s=3.0)
+    sx, _, _ = tracks_lib.smooth_poses(x, np.zeros(80), np.zeros(80), valid, window_s=3.0)
     np.testing.assert_allclose(sx[valid], x[valid], atol=1e-9)  # no run leaks into the other
     raw = (x, np.zeros(80), np.zeros(80))
-    assert all(a is b for a, b in zip(common.smooth_poses(*raw, valid, window_s=0.0), raw))
+    assert all(a is b for a, b in zip(tracks_lib.smooth_poses(*raw, valid, window_s=0.0), raw))
 
 
 def _jittery_ego_pickle(tmp_path) -> tuple[pathlib.Path, dict]:
@@ -450,7 +452,7 @@ def _jittery_ego_pickle(tmp_path) -> tuple[pathlib.Path, dict]:
 def test_scenarionet_ego_smoothing_zero_keeps_the_source_poses_byte_identical(tmp_path):
     path, data = _jittery_ego_pickle(tmp_path)
     state = data["tracks"]["ego"]["state"]
-    src_x, src_y = common.shift_forward(state["position"][:, 0], state["position"][:, 1], state["heading"],
+    src_x, src_y = tracks_lib.shift_forward(state["position"][:, 0], state["position"][:, 1], state["heading"],
                                         scenarionet.EGO_REAR_AXLE_TO_CENTRE_M["nuscenes"])
     raw, = scenarionet.import_scenarionet([path], ego_smoothing_s=0.0)[0].scenarios
     assert raw.tracks.x[0].tobytes() == src_x.tobytes() and raw.tracks.y[0].tobytes() == src_y.tobytes()

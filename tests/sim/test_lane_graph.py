@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from r2lpl.sim import geometry, types
-from r2lpl.sim.importers import av2, common, scenarionet
+from r2lpl.sim.importers import av2, scenarionet
+from r2lpl.sim.importers import lanes as lanes_lib
 
 import importer_fixtures as fx
 from real_data import REAL_DATA
@@ -23,9 +24,9 @@ from real_data import REAL_DATA
 def reference_infer_lane_graph(lanes, max_gap_m=1.5, max_heading_diff_rad=np.radians(30.0)):
     starts = np.array([ln.centerline[0] for ln in lanes])  # (L, 2)
     ends = np.array([ln.centerline[-1] for ln in lanes])
-    h = np.array([common.heading_at_ends(ln.centerline) for ln in lanes])  # (L, 2) start, end
+    h = np.array([lanes_lib.heading_at_ends(ln.centerline) for ln in lanes])  # (L, 2) start, end
     gap = np.hypot(*(ends[:, None, :] - starts[None, :, :]).transpose(2, 0, 1))  # (A, B)
-    ok = (gap <= max_gap_m) & (common.angle_diff(h[:, None, 1], h[None, :, 0]) <= max_heading_diff_rad)
+    ok = (gap <= max_gap_m) & (lanes_lib.angle_diff(h[:, None, 1], h[None, :, 0]) <= max_heading_diff_rad)
     np.fill_diagonal(ok, False)
     ids = [ln.lane_id for ln in lanes]
     return [dataclasses.replace(ln, successors=[ids[b] for b in np.flatnonzero(ok[i])],
@@ -39,17 +40,17 @@ def reference_infer_neighbours(lanes, min_offset_m=2.0, max_offset_m=5.0, max_he
     for i in cand:
         line = lanes[i].centerline
         mid = geometry.resample_by_count(line, 3)[1:2]  # (1, 2) point at half the arc length
-        h_mid = common.project_to_polyline(mid, line)[1][0]
+        h_mid = lanes_lib.project_to_polyline(mid, line)[1][0]
         best = {"left": (np.inf, None), "right": (np.inf, None)}
         for j in cand:
             other = lanes[j].centerline
             if j == i or np.min(np.hypot(*(other - mid).T)) > max_offset_m + 50.0:
                 continue
-            dist, head, lat = (v[0] for v in common.project_to_polyline(mid, other))
+            dist, head, lat = (v[0] for v in lanes_lib.project_to_polyline(mid, other))
             near_end = min(np.hypot(*(other[0] - mid[0])), np.hypot(*(other[-1] - mid[0])))
             if not (min_offset_m <= dist <= max_offset_m) or near_end <= dist + 1e-6:
                 continue
-            if common.angle_diff(head, h_mid) > max_heading_diff_rad:
+            if lanes_lib.angle_diff(head, h_mid) > max_heading_diff_rad:
                 continue
             side = "right" if lat > 0 else "left"
             if dist < best[side][0]:
@@ -90,10 +91,10 @@ def _bare(lanes):
 def assert_same_graph(lanes):
     """Inferred from scratch, and roadblocks over the given neighbours: both as the reference."""
     bare = _bare(lanes)
-    new = common.assign_roadblocks(common.infer_neighbours(common.infer_lane_graph(bare)))
+    new = lanes_lib.assign_roadblocks(lanes_lib.infer_neighbours(lanes_lib.infer_lane_graph(bare)))
     old = reference_assign_roadblocks(reference_infer_neighbours(reference_infer_lane_graph(bare)))
     assert _graph(new) == _graph(old)
-    assert _graph(common.assign_roadblocks(lanes)) == _graph(reference_assign_roadblocks(lanes))
+    assert _graph(lanes_lib.assign_roadblocks(lanes)) == _graph(reference_assign_roadblocks(lanes))
     return new
 
 
@@ -136,7 +137,7 @@ def test_hand_made_fixtures_give_the_reference_graph():
     far = assert_same_graph([_lane("m", [[0, 0], [20, 0]]), _lane("far", [[-100, 3], [200, 3]])])
     assert far[0].left_neighbor is None
     # (the all-pairs rule failed on a map without lanes; the indexed one returns none)
-    assert common.assign_roadblocks(common.infer_neighbours(common.infer_lane_graph([]))) == []
+    assert lanes_lib.assign_roadblocks(lanes_lib.infer_neighbours(lanes_lib.infer_lane_graph([]))) == []
 
 
 @pytest.mark.parametrize("seed", range(6))

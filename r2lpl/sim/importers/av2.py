@@ -32,6 +32,8 @@ import shapely.geometry
 
 from r2lpl.sim import types
 from r2lpl.sim.importers import common
+from r2lpl.sim.importers import lanes as lanes_lib
+from r2lpl.sim.importers import tracks as tracks_lib
 
 C = types.ObjectCategory
 # The AV2 fleet car (Ford Fusion Hybrid): box size and rear axle -> box centre [m].
@@ -146,32 +148,32 @@ def read_map(path: pathlib.Path, map_id: str) -> tuple[types.MapData, dict]:
     lanes = []
     for lane_id, seg in kept.items():
         record = f"lane_segment {lane_id}"
-        left = common.polyline_xy(path, get(seg, "left_lane_boundary", record), record, "left_lane_boundary")
-        right = common.polyline_xy(path, get(seg, "right_lane_boundary", record), record, "right_lane_boundary")
-        centre = (common.polyline_xy(path, seg["centerline"], record, "centerline")
-                  if seg.get("centerline") else common.mid_line(left, right))
+        left = lanes_lib.polyline_xy(path, get(seg, "left_lane_boundary", record), record, "left_lane_boundary")
+        right = lanes_lib.polyline_xy(path, get(seg, "right_lane_boundary", record), record, "right_lane_boundary")
+        centre = (lanes_lib.polyline_xy(path, seg["centerline"], record, "centerline")
+                  if seg.get("centerline") else lanes_lib.mid_line(left, right))
         lanes.append(types.Lane(
             lane_id=lane_id, kind="lane_connector" if get(seg, "is_intersection", record) else "lane",
             roadblock_id="", centerline=centre, left_boundary=left, right_boundary=right,
-            width=common.mean_separation(left, right), speed_limit=None,  # AV2 has no limits
+            width=lanes_lib.mean_separation(left, right), speed_limit=None,  # AV2 has no limits
             predecessors=[common.sanitize_id(x) for x in get(seg, "predecessors", record, list)],
             successors=[common.sanitize_id(x) for x in get(seg, "successors", record, list)],
             left_neighbor=_opt_id(seg.get("left_neighbor_id")),
             right_neighbor=_opt_id(seg.get("right_neighbor_id")),
             extra={"lane_type": seg.get("lane_type", "VEHICLE")}))
     lanes, dropped_neighbours = _clean_links(lanes)
-    lanes = common.assign_roadblocks(lanes)
+    lanes = lanes_lib.assign_roadblocks(lanes)
 
     areas = []
     for area_id, rec in data["drivable_areas"].items():
-        ring = common.polyline_xy(path, get(rec, "area_boundary", f"drivable_area {area_id}"),
+        ring = lanes_lib.polyline_xy(path, get(rec, "area_boundary", f"drivable_area {area_id}"),
                                   f"drivable_area {area_id}", "area_boundary", min_points=3)
         areas.append(types.MapArea(f"da-{common.sanitize_id(area_id)}", "drivable_area",
                                    _polygon(ring)))
     for area_id, rec in data["pedestrian_crossings"].items():
         record = f"pedestrian_crossing {area_id}"
-        e1 = common.polyline_xy(path, get(rec, "edge1", record), record, "edge1")
-        e2 = common.polyline_xy(path, get(rec, "edge2", record), record, "edge2")
+        e1 = lanes_lib.polyline_xy(path, get(rec, "edge1", record), record, "edge1")
+        e2 = lanes_lib.polyline_xy(path, get(rec, "edge2", record), record, "edge2")
         areas.append(types.MapArea(f"cw-{common.sanitize_id(area_id)}", "crosswalk",
                                    _polygon(np.concatenate([e1, e2[::-1]]))))
     facts = {"map_file": str(path), "lanes_dropped_by_type": len(segments) - len(kept),
@@ -217,7 +219,7 @@ def _clean_links(lanes: list[types.Lane]) -> tuple[list[types.Lane], int]:
         for side in ("left_neighbor", "right_neighbor"):
             n = getattr(ln, side)
             if n is not None and (n not in by_id or
-                                  common.angle_diff(direction(ln), direction(by_id[n])) > np.pi / 2):
+                                  lanes_lib.angle_diff(direction(ln), direction(by_id[n])) > np.pi / 2):
                 dropped += n in by_id
                 setattr(ln, side, None)
     return lanes, dropped
@@ -257,11 +259,11 @@ def _import_forecasting(folder: pathlib.Path) -> tuple[types.Scenario, types.Map
         kind = str(cols["object_type"][m[0]])
         vals = np.stack([cols["position_x"][m], cols["position_y"][m], np.unwrap(cols["heading"][m]),
                          cols["velocity_x"][m], cols["velocity_y"][m]], axis=-1)
-        grid, valid = common.interpolate_to_grid(step[m] * dt_src, vals, t_grid,
+        grid, valid = tracks_lib.interpolate_to_grid(step[m] * dt_src, vals, t_grid,
                                                  max_gap_s=1.5 * dt_src, tol_s=0.01)
         x, y, h, vx, vy = grid.T
         if track == "AV":
-            x, y = common.shift_forward(x, y, h, EGO_REAR_AXLE_TO_CENTRE_M)
+            x, y = tracks_lib.shift_forward(x, y, h, EGO_REAR_AXLE_TO_CENTRE_M)
             size, cat = (EGO_LENGTH_M, EGO_WIDTH_M), C.EGO
         else:
             size = FORECASTING_BOX_SIZES_M.get(kind, FORECASTING_BOX_SIZES_M["other"])
@@ -284,10 +286,10 @@ def _import_forecasting(folder: pathlib.Path) -> tuple[types.Scenario, types.Map
                    f"{EGO_LENGTH_M} x {EGO_WIDTH_M} m",
         "source_dt_s": dt_src, "map": map_facts,
     }
-    scenario = common.finish_scenario(
+    scenario = tracks_lib.finish_scenario(
         parquet, scenario_id=f"av2-{common.sanitize_id(log_id)}", map_data=map_data, source="av2",
         track_ids=[common.sanitize_id(t) for t in order], categories=cats,
-        tracks=common.stack_tracks(rows), metadata=metadata)
+        tracks=tracks_lib.stack_tracks(rows), metadata=metadata)
     return scenario, map_data
 
 
@@ -335,7 +337,7 @@ def _import_sensor(folder: pathlib.Path) -> tuple[types.Scenario, types.MapData]
     r, xyz = ego_at(np.clip(t_grid, t_pose[0], t_pose[-1]))
     yaw = r.as_matrix()
     h = np.arctan2(yaw[:, 1, 0], yaw[:, 0, 0])
-    x, y = common.shift_forward(xyz[:, 0], xyz[:, 1], h, EGO_REAR_AXLE_TO_CENTRE_M)
+    x, y = tracks_lib.shift_forward(xyz[:, 0], xyz[:, 1], h, EGO_REAR_AXLE_TO_CENTRE_M)
     rows = [dict(x=x, y=y, heading=h, length=np.full_like(x, EGO_LENGTH_M),
                  width=np.full_like(x, EGO_WIDTH_M), valid=ego_valid)]
     cats, ids = [int(C.EGO)], ["ego"]
@@ -354,7 +356,7 @@ def _import_sensor(folder: pathlib.Path) -> tuple[types.Scenario, types.MapData]
         m = m[np.argsort(t_ann[keep][m])]
         vals = np.stack([centre[m, 0], centre[m, 1], np.unwrap(box_yaw[m]),
                          ann["length_m"][keep][m], ann["width_m"][keep][m]], -1)
-        grid, valid = common.interpolate_to_grid(t_ann[keep][m], vals, t_grid,
+        grid, valid = tracks_lib.interpolate_to_grid(t_ann[keep][m], vals, t_grid,
                                                  max_gap_s=ANNOTATION_MAX_GAP_S, tol_s=0.05)
         rows.append(dict(x=grid[:, 0], y=grid[:, 1], heading=grid[:, 2], length=grid[:, 3],
                          width=grid[:, 4], valid=valid))
@@ -373,9 +375,9 @@ def _import_sensor(folder: pathlib.Path) -> tuple[types.Scenario, types.MapData]
         "unmapped_categories_as_generic_object": unmapped, "map": map_facts,
         "annotations_outside_ego_pose_span_dropped": int((~in_span).sum()),
     }
-    scenario = common.finish_scenario(
+    scenario = tracks_lib.finish_scenario(
         ann_path, scenario_id=f"av2-{common.sanitize_id(log_id)}", map_data=map_data, source="av2",
-        track_ids=ids, categories=cats, tracks=common.stack_tracks(rows), metadata=metadata,
+        track_ids=ids, categories=cats, tracks=tracks_lib.stack_tracks(rows), metadata=metadata,
         velocities_from_positions=True)
     return scenario, map_data
 

@@ -34,6 +34,8 @@ import shapely.geometry
 
 from r2lpl.sim import types
 from r2lpl.sim.importers import common
+from r2lpl.sim.importers import lanes as lanes_lib
+from r2lpl.sim.importers import tracks as tracks_lib
 
 C = types.ObjectCategory
 # Globals a pickled numpy array needs (both numpy 1 and numpy 2 module names) and the
@@ -107,7 +109,7 @@ def import_scenarionet(sources: list[pathlib.Path], ego_smoothing_s: float | Non
                        ) -> tuple[types.ScenarioSet, list[str]]:
     """Import ScenarioNet pickles (files or folders of them); returns (set, ["PATH: reason"]).
 
-    ego_smoothing_s [s]: the window of the ego-pose fit (`common.smooth_poses`); None: the
+    ego_smoothing_s [s]: the window of the ego-pose fit (`tracks_lib.smooth_poses`); None: the
     dataset's default (EGO_SMOOTHING_S), 0: the raw source poses."""
     if ego_smoothing_s is not None and not (np.isfinite(ego_smoothing_s) and ego_smoothing_s >= 0.0):
         raise ValueError(f"ego_smoothing_s must be a window in seconds >= 0 (0: raw poses), got {ego_smoothing_s}")
@@ -189,7 +191,7 @@ def import_pickle(path: pathlib.Path, ego_smoothing_s: float | None = None) -> t
         ego["length"], ego["width"] = ego["width"], ego["length"]
         notes.append("ego length and width were swapped in the source; swapped back")
     offset = EGO_REAR_AXLE_TO_CENTRE_M.get(dataset, 0.0)
-    ego["x"], ego["y"] = common.shift_forward(ego["x"], ego["y"], ego["heading"], offset)
+    ego["x"], ego["y"] = tracks_lib.shift_forward(ego["x"], ego["y"], ego["heading"], offset)
 
     smoothing_s = EGO_SMOOTHING_S.get(dataset, 0.0) if ego_smoothing_s is None else float(ego_smoothing_s)
 
@@ -212,16 +214,16 @@ def import_pickle(path: pathlib.Path, ego_smoothing_s: float | None = None) -> t
         "velocities": ("smoothed finite differences (Savitzky-Golay)" if dataset in VELOCITY_FROM_POSITIONS
                        else "source"),
         "ego_box": f"source ego position moved {offset} m forward (rear axle -> box centre)",
-        "ego_smoothing": (f"Savitzky-Golay fit (order {common.SMOOTHING_POLYORDER}, {smoothing_s:g} s window) of "
+        "ego_smoothing": (f"Savitzky-Golay fit (order {tracks_lib.SMOOTHING_POLYORDER}, {smoothing_s:g} s window) of "
                           "the ego's x, y and heading per valid run; import with --ego-smoothing-s 0 for "
                           "the raw poses" if smoothing_s > 0 else "none: the source's poses"),
         "traffic_lights": "from dynamic_map_states" if lights else "none in the source",
         "notes": notes + map_notes,
     }
-    scenario = common.finish_scenario(
+    scenario = tracks_lib.finish_scenario(
         path, scenario_id=map_id, map_data=map_data, source=common.sanitize_id(dataset),
         track_ids=[common.sanitize_id(t) for t in order], categories=cats,
-        tracks=common.stack_tracks(rows), metadata=metadata, traffic_lights=lights,
+        tracks=tracks_lib.stack_tracks(rows), metadata=metadata, traffic_lights=lights,
         velocities_from_positions=dataset in VELOCITY_FROM_POSITIONS, ego_smoothing_s=smoothing_s)
     return scenario, map_data
 
@@ -248,7 +250,7 @@ def _track(path, tid, track, num_src, t_src, t_grid, dt_src) -> dict[str, np.nda
     else:
         v = cols[valid].copy()
         v[:, 2] = np.unwrap(v[:, 2])
-        grid, ok = (common.interpolate_to_grid(t_src[valid], v, t_grid, 1.5 * dt_src, 0.01)
+        grid, ok = (tracks_lib.interpolate_to_grid(t_src[valid], v, t_grid, 1.5 * dt_src, 0.01)
                     if valid.any() else (np.zeros((len(t_grid), 7)), np.zeros(len(t_grid), bool)))
     return dict(zip(("x", "y", "heading", "vx", "vy", "length", "width"), grid.T.copy()), valid=ok)
 
@@ -280,7 +282,7 @@ def read_map(path, features: dict, map_id: str, dataset: str) -> tuple[types.Map
         record = f"map_feature {fid}"
         kind = str(_get(path, feat, "type", record))
         if kind.startswith("LANE_") and kind != "LANE_BIKE_LANE":
-            centre = _dedupe(common.polyline_xy(path, _get(path, feat, "polyline", record), record, "polyline"))
+            centre = _dedupe(lanes_lib.polyline_xy(path, _get(path, feat, "polyline", record), record, "polyline"))
             if len(centre) < 2:
                 notes.append(f"lane {fid} has fewer than 2 distinct points; left out")
                 continue
@@ -298,21 +300,21 @@ def read_map(path, features: dict, map_id: str, dataset: str) -> tuple[types.Map
                 predecessors=[common.sanitize_id(x) for x in feat.get("entry_lanes") or []],
                 extra={"source_type": kind}))
         elif kind == "CROSSWALK" and feat.get("polygon") is not None:
-            ring = common.polyline_xy(path, feat["polygon"], record, "polygon", min_points=3)
+            ring = lanes_lib.polyline_xy(path, feat["polygon"], record, "polygon", min_points=3)
             areas.append(types.MapArea(f"cw-{common.sanitize_id(fid)}", "crosswalk",
                                        shapely.make_valid(shapely.geometry.Polygon(ring))))
         elif str(fid).startswith("boundary_"):
-            ring = common.polyline_xy(path, _get(path, feat, "polyline", record), record, "polyline")
+            ring = lanes_lib.polyline_xy(path, _get(path, feat, "polyline", record), record, "polyline")
             if len(ring) >= 4 and np.allclose(ring[0], ring[-1]):
                 rings.append(shapely.geometry.Polygon(ring))
     if not lanes:
         raise common.SourceError(path, "no lanes (LANE_* features with a polyline)", "map_features", "type")
     if not given_graph:
-        lanes = common.infer_neighbours(common.infer_lane_graph(lanes))
+        lanes = lanes_lib.infer_neighbours(lanes_lib.infer_lane_graph(lanes))
         notes.append("lane graph inferred: successors from endpoint proximity (<= 1.5 m, <= 30 deg), "
                      "neighbours from parallel lanes 2-5 m to the side")
     lanes = _connector_widths(lanes)
-    lanes = common.assign_roadblocks(lanes)
+    lanes = lanes_lib.assign_roadblocks(lanes)
     if rings:  # even-odd rule: a ring inside another ring is a hole
         surface = shapely.make_valid(shapely.geometry.Polygon())
         for ring in rings:
@@ -332,7 +334,7 @@ def _width_from_polygon(path, polygon, centre: np.ndarray, record: str) -> float
     """Lane width [m]: twice the median distance from the centreline to the lane polygon edge."""
     if polygon is None:
         return None
-    ring = common.polyline_xy(path, polygon, record, "polygon", min_points=3)
+    ring = lanes_lib.polyline_xy(path, polygon, record, "polygon", min_points=3)
     edge = shapely.geometry.LinearRing(ring)
     d = shapely.distance(edge, shapely.points(centre))
     return float(np.clip(2.0 * np.median(d), *LANE_WIDTH_RANGE_M))
@@ -346,6 +348,6 @@ def _connector_widths(lanes: list[types.Lane]) -> list[types.Lane]:
         if ln.width is None:
             linked = [width[i] for i in ln.predecessors + ln.successors if width.get(i) is not None]
             ln = dataclasses.replace(ln, width=float(np.mean(linked)) if linked
-                                     else common.DEFAULT_LANE_WIDTH_M)
+                                     else lanes_lib.DEFAULT_LANE_WIDTH_M)
         out.append(ln)
     return out
