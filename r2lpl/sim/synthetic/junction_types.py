@@ -21,6 +21,7 @@ import numpy as np
 
 from r2lpl.sim import types
 from r2lpl.sim.synthetic import scenario_types as st
+from r2lpl.sim.synthetic import surroundings
 
 JUNCTION_MAPS = ("city-grid-0", "four-way-0", "t-junction-0")
 ROUTE_NAME = re.compile(r"^(?:(?P<j>j\d\d)_)?(?P<frm>east|west|north|south)_to_(?P<to>east|west|north|south)_"
@@ -52,7 +53,7 @@ class JunctionSetup:
         self.connector = conn
         self.stop_s = starts[conn]
         self.approach = self.lanes[:self.lanes.index(conn)]
-        self.group = st.signal_group_of(b.layout, conn)
+        self.group = surroundings.signal_group_of(b.layout, conn)
         info = b.layout.meta["junctions"][junction]
         self.center = np.asarray(info["center"], np.float64)
         self.exit_crosswalk = info["arms"][to]["crosswalk"]
@@ -76,10 +77,10 @@ class JunctionSetup:
 def _background(b: st.WorldBuilder, setup: JunctionSetup, lights, density: float) -> None:
     rng = b.rng
     b.reserve(setup.lanes, 0.0, setup.stop_s + 5.0)  # the ego's approach: only what the type places
-    st.populate(b, setup.center, float(rng.uniform(70.0, 100.0)), gap_mean_m=density, lights=lights,
-                cyclist_fraction=0.03)
-    st.add_sources(b, setup.center, 200.0, per_minute=float(rng.uniform(4.0, 10.0)))
-    st.crosswalk_pedestrians(b, setup.center, 60.0, float(rng.uniform(0.2, 1.2)))
+    surroundings.populate(b, setup.center, float(rng.uniform(70.0, 100.0)), gap_mean_m=density, lights=lights,
+                          cyclist_fraction=0.03)
+    surroundings.add_sources(b, setup.center, 200.0, per_minute=float(rng.uniform(4.0, 10.0)))
+    surroundings.crosswalk_pedestrians(b, setup.center, 60.0, float(rng.uniform(0.2, 1.2)))
 
 
 def _plan(scenario_type: str, b: st.WorldBuilder, setup: JunctionSetup, lights, meta: dict) -> st.Plan:
@@ -95,11 +96,11 @@ def _starting(rng: np.random.Generator, catalog, scenario_type: str, movement: s
     setup = JunctionSetup(b, *routes[int(rng.integers(len(routes)))])
     waiting = rng.random() < 0.75
     if waiting:  # red now, green in 0.3-3 s after the current step
-        lights = st.lights_for(entry.layout, rng, setup.group, float(rng.uniform(2.3, 5.0)))
+        lights = surroundings.lights_for(entry.layout, rng, setup.group, float(rng.uniform(2.3, 5.0)))
         s0 = setup.queue(int(rng.choice(3, p=[0.6, 0.3, 0.1])), float(rng.uniform(2.0, 3.5)))
         v0 = 0.0
     else:  # green for a while, the ego rolls up slowly
-        lights = st.lights_for(entry.layout, rng, setup.group, -float(rng.uniform(0.0, 6.0)))
+        lights = surroundings.lights_for(entry.layout, rng, setup.group, -float(rng.uniform(0.0, 6.0)))
         s0 = setup.stop_s - EGO_FRONT_M - float(rng.uniform(8.0, 20.0))
         v0 = float(rng.uniform(0.5, 2.0))
     if s0 < 5.0:
@@ -111,8 +112,8 @@ def _starting(rng: np.random.Generator, catalog, scenario_type: str, movement: s
     _background(b, setup, lights, density)
     if movement == "right_turn" and rng.random() < 0.35:  # people on the exit crosswalk
         for k in range(int(rng.integers(1, 3))):
-            st.crossing_pedestrian(b, setup.exit_crosswalk, reverse=bool(rng.random() < 0.5),
-                                   approach_m=float(rng.uniform(0.0, 6.0)), start_step=int(rng.integers(0, 60)))
+            surroundings.crossing_pedestrian(b, setup.exit_crosswalk, reverse=bool(rng.random() < 0.5),
+                                             approach_m=float(rng.uniform(0.0, 6.0)), start_step=int(rng.integers(0, 60)))
     return _plan(scenario_type, b, setup, lights, dict(variant="waiting" if waiting else "rolling",
                                                        junction=setup.junction, movement=movement,
                                                        protected_left=setup.protected_left))
@@ -147,7 +148,7 @@ def waiting_for_pedestrian_to_cross(rng, catalog) -> st.Plan:
         if not routes:
             raise st.Redraw("no turn with people on its green")
         setup = JunctionSetup(b, *routes[int(rng.integers(len(routes)))])
-        lights = st.lights_for(entry.layout, rng, setup.group, -float(rng.uniform(0.0, 3.0)))
+        lights = surroundings.lights_for(entry.layout, rng, setup.group, -float(rng.uniform(0.0, 3.0)))
         s0 = setup.stop_s - EGO_FRONT_M - float(rng.uniform(12.0, 35.0))
         b.set_ego(setup.path, max(s0, 3.0), float(rng.uniform(4.0, 8.0)))
         _pedestrians_ahead(b, setup.exit_crosswalk, b.pose(setup.path, setup.stop_s + 25.0)[:2], (10.0, 18.0))
@@ -155,16 +156,16 @@ def waiting_for_pedestrian_to_cross(rng, catalog) -> st.Plan:
     else:  # at a red light: people cross in front of the waiting ego
         routes = movement_routes(entry.layout, ("straight", "right_turn", "left_turn"))
         setup = JunctionSetup(b, *routes[int(rng.integers(len(routes)))])
-        walk = st.walk_group(entry.layout, setup.own_crosswalk)
+        walk = surroundings.walk_group(entry.layout, setup.own_crosswalk)
         if walk is None:
             raise st.Redraw("no walk phase for the ego's crosswalk")
-        lights = st.lights_for(entry.layout, rng, walk, -float(rng.uniform(0.0, 3.0)))
+        lights = surroundings.lights_for(entry.layout, rng, walk, -float(rng.uniform(0.0, 3.0)))
         s0 = setup.queue(0, 0.0) - float(rng.uniform(0.3, 1.5))
         b.set_ego(setup.path, s0, 0.0)
         for k in range(int(rng.integers(2, 5))):
-            st.crossing_pedestrian(b, setup.own_crosswalk, reverse=bool(rng.random() < 0.5),
-                                   approach_m=float(rng.uniform(0.0, 4.0)), start_step=int(rng.integers(0, 30)),
-                                   wait_for_gap=False)
+            surroundings.crossing_pedestrian(b, setup.own_crosswalk, reverse=bool(rng.random() < 0.5),
+                                             approach_m=float(rng.uniform(0.0, 4.0)), start_step=int(rng.integers(0, 30)),
+                                             wait_for_gap=False)
         variant = "red_light"
     _background(b, setup, lights, float(rng.uniform(20.0, 50.0)))
     return _plan("waiting_for_pedestrian_to_cross", b, setup, lights, dict(variant=variant, junction=setup.junction))
@@ -186,7 +187,7 @@ def _midblock_pedestrians(rng, catalog) -> st.Plan:
     _pedestrians_ahead(b, cw, b.pose(path, cross_s)[:2], (14.0, 24.0))
     b.reserve(lanes, s0 - 10.0, cross_s + 10.0)
     center = np.asarray(b.pose(path, s0 + 40.0)[:2])
-    st.populate(b, center, 110.0, gap_mean_m=float(rng.uniform(25.0, 60.0)))
+    surroundings.populate(b, center, 110.0, gap_mean_m=float(rng.uniform(25.0, 60.0)))
     _park_pickup(b, rng)
     return st.Plan("waiting_for_pedestrian_to_cross", entry, b.world({}), lanes, None, dict(variant="midblock"))
 
@@ -205,9 +206,9 @@ def _pedestrians_ahead(b: st.WorldBuilder, crosswalk: str, ego_lane_xy, near_tri
     spread = np.sort(rng.uniform(-1.4, 1.4, n))
     speed = float(rng.uniform(1.0, 1.4))
     for k, off in enumerate(spread):
-        st.crossing_pedestrian(b, crosswalk, reverse=bool(reverse), approach_m=0.4 * k, trigger_m=trigger + 2.0 * k,
-                               signal=False, wait_for_gap=False, spread_m=float(off),
-                               speed_mps=speed * float(rng.uniform(0.9, 1.1)))
+        surroundings.crossing_pedestrian(b, crosswalk, reverse=bool(reverse), approach_m=0.4 * k, trigger_m=trigger + 2.0 * k,
+                                         signal=False, wait_for_gap=False, spread_m=float(off),
+                                         speed_mps=speed * float(rng.uniform(0.9, 1.1)))
 
 
 def _park_pickup(b: st.WorldBuilder, rng: np.random.Generator, occupancy: float = 0.5) -> None:
@@ -225,7 +226,7 @@ def red_light_queue(rng, catalog) -> st.Plan:
     b = st.WorldBuilder(entry, rng)
     routes = movement_routes(entry.layout, ("straight", "right_turn", "left_turn"))
     setup = JunctionSetup(b, *routes[int(rng.integers(len(routes)))])
-    lights = st.lights_for(entry.layout, rng, setup.group, float(rng.uniform(5.0, 14.0)))
+    lights = surroundings.lights_for(entry.layout, rng, setup.group, float(rng.uniform(5.0, 14.0)))
     s0 = setup.queue(int(rng.integers(2, 6)), float(rng.uniform(1.7, 2.5)))
     if s0 < 5.0:
         raise st.Redraw("queue longer than the approach")

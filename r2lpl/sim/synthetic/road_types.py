@@ -26,6 +26,7 @@ from r2lpl.sim import types
 from r2lpl.sim.synthetic import behaviour
 from r2lpl.sim.synthetic import junction_types as jt
 from r2lpl.sim.synthetic import scenario_types as st
+from r2lpl.sim.synthetic import surroundings
 from r2lpl.sim.synthetic import traffic as tr
 
 STEPS = tr.NUM_STEPS
@@ -96,16 +97,16 @@ def braking_cap(v0: float, start_s: float, decel: float, release_s: float = math
 def background(b: st.WorldBuilder, center: np.ndarray, rng, gap_mean: float, lights=None, mobil: bool = True,
                radius: float = 110.0, sources: float = 6.0) -> None:
     multi = b.entry.name not in jt.JUNCTION_MAPS
-    st.populate(b, center, radius, gap_mean_m=gap_mean, mobil=mobil and multi, lights=lights,
-                cyclist_fraction=0.02 if b.entry.name in ("straight-0", "city-grid-0") else 0.0)
+    surroundings.populate(b, center, radius, gap_mean_m=gap_mean, mobil=mobil and multi, lights=lights,
+                          cyclist_fraction=0.02 if b.entry.name in ("straight-0", "city-grid-0") else 0.0)
     if sources > 0:
-        st.add_sources(b, center, 300.0, per_minute=sources, mobil=mobil and multi)
+        surroundings.add_sources(b, center, 300.0, per_minute=sources, mobil=mobil and multi)
     if b.layout.meta.get("crosswalk_axes"):
-        st.crosswalk_pedestrians(b, center, 120.0, float(rng.uniform(0.2, 1.0)))
+        surroundings.crosswalk_pedestrians(b, center, 120.0, float(rng.uniform(0.2, 1.0)))
 
 
 def road_lights(b: st.WorldBuilder, rng):
-    return st.lights_for(b.layout, rng)
+    return surroundings.lights_for(b.layout, rng)
 
 
 def ego_on_lane(rng, catalog, names, speed_range: tuple[float, float], need_neighbour: bool = False,
@@ -244,8 +245,8 @@ def low_magnitude_speed(rng, catalog) -> st.Plan:
     b.reserve(lanes, s0 - 12.0, s0 + 200.0)
     lights = road_lights(b, rng)
     center = np.asarray(b.pose(path, s0 + 20.0)[:2])
-    st.populate(b, center, 90.0, gap_mean_m=float(rng.uniform(3.0, 10.0)), gap_min_m=6.0, time_gap_s=0.1,
-                lights=lights, style="hesitant", mobil=False)
+    surroundings.populate(b, center, 90.0, gap_mean_m=float(rng.uniform(3.0, 10.0)), gap_min_m=6.0, time_gap_s=0.1,
+                          lights=lights, style="hesitant", mobil=False)
     return _plan("low_magnitude_speed", b, lanes, lights, dict(queue=n))
 
 
@@ -272,11 +273,11 @@ def near_multiple_vehicles(rng, catalog) -> st.Plan:
     b.reserve(lanes, s0 - 8.0, s0 + 10.0)
     center = np.asarray(b.pose(path, s0 + 10.0)[:2])
     slow = float(rng.uniform(0.35, 0.75))
-    st.populate(b, center, 85.0, gap_mean_m=float(rng.uniform(2.0, 8.0)), gap_min_m=6.0,
-                time_gap_s=float(rng.uniform(0.2, 0.6)) * slow, lights=lights, mobil=b.entry.name != "city-grid-0")
+    surroundings.populate(b, center, 85.0, gap_mean_m=float(rng.uniform(2.0, 8.0)), gap_min_m=6.0,
+                          time_gap_s=float(rng.uniform(0.2, 0.6)) * slow, lights=lights, mobil=b.entry.name != "city-grid-0")
     for v in b.vehicles:  # dense traffic flows slowly
         v.driver = dataclasses.replace(v.driver, desired_speed_factor=v.driver.desired_speed_factor * slow)
-    st.settle_speeds(b, b.vehicles, lights)
+    surroundings.settle_speeds(b, b.vehicles, lights)
     if rng.random() < 0.3:
         _cut_in(b, path, s0, rng, v0)
     return _plan("near_multiple_vehicles", b, lanes, lights, dict(flow_factor=round(slow, 3)))
@@ -315,12 +316,12 @@ def _fast_turn(rng, catalog) -> st.Plan:
     if not routes:
         raise st.Redraw("no protected turn")
     setup = jt.JunctionSetup(b, *routes[int(rng.integers(len(routes)))])
-    lights = st.lights_for(entry.layout, rng, setup.group, -float(rng.uniform(0.0, 2.0)))
+    lights = surroundings.lights_for(entry.layout, rng, setup.group, -float(rng.uniform(0.0, 2.0)))
     v0 = float(rng.uniform(7.0, 11.0))
     s0 = setup.stop_s - types.EGO.length_m / 2 - float(rng.uniform(15.0, 35.0))
     b.set_ego(setup.path, max(s0, 3.0), v0)
     b.reserve(setup.lanes, 0.0, setup.stop_s + 60.0)
-    st.populate(b, setup.center, 90.0, gap_mean_m=float(rng.uniform(30.0, 60.0)), lights=lights)
+    surroundings.populate(b, setup.center, 90.0, gap_mean_m=float(rng.uniform(30.0, 60.0)), lights=lights)
     return _plan("high_lateral_acceleration", b, setup.lanes, lights, dict(variant="junction_turn"))
 
 
@@ -387,8 +388,8 @@ def changing_lane(rng, catalog) -> st.Plan:
         bx, by, bh = b.pose(path, s_block)
         b.add_static(bx, by, bh, size, int(types.ObjectCategory.VEHICLE), "parked")
         if reason == "cones":
-            st.cones_across(b, path, s_block - 25.0, s_block - 6.0, -1.0 if _target_on_left(road, start_lanes, target)
-                            else 1.0)
+            surroundings.cones_across(b, path, s_block - 25.0, s_block - 6.0, -1.0 if _target_on_left(road, start_lanes, target)
+                                      else 1.0)
     b.reserve(start_lanes, s0 - 10.0, s_block + 30.0)
     b.reserve(target, s0_t - 12.0, s0_t + 25.0)
     lights = road_lights(b, rng)
@@ -488,9 +489,9 @@ def traversing_pickup_dropoff(rng, catalog) -> st.Plan:
     jt._park_pickup(b, rng, float(rng.uniform(0.3, 0.8)))
     b.reserve(lanes, s0 - 10.0, s0 + 25.0)
     center = np.asarray(b.pose(path, s0 + 60.0)[:2])
-    st.populate(b, center, 120.0, gap_mean_m=float(rng.uniform(25.0, 60.0)),
-                lane_filter=lambda lane: not lane.lane_id.startswith("layby"))
-    st.crosswalk_pedestrians(b, center, 150.0, float(rng.uniform(0.3, 1.5)))
+    surroundings.populate(b, center, 120.0, gap_mean_m=float(rng.uniform(25.0, 60.0)),
+                          lane_filter=lambda lane: not lane.lane_id.startswith("layby"))
+    surroundings.crosswalk_pedestrians(b, center, 150.0, float(rng.uniform(0.3, 1.5)))
     return _plan("traversing_pickup_dropoff", b, lanes, {}, dict(stopped_in_bay=n_stopped))
 
 
@@ -526,6 +527,6 @@ def traffic_jam(rng, catalog) -> st.Plan:
     b.reserve(lanes, s0 - 12.0, front + 80.0)
     lights = road_lights(b, rng)
     center = np.asarray(b.pose(path, s0 + 20.0)[:2])
-    st.populate(b, center, 110.0, gap_mean_m=float(rng.uniform(4.0, 20.0)), gap_min_m=6.0, time_gap_s=0.2,
-                lights=lights, mobil=b.entry.name != "city-grid-0")
+    surroundings.populate(b, center, 110.0, gap_mean_m=float(rng.uniform(4.0, 20.0)), gap_min_m=6.0, time_gap_s=0.2,
+                          lights=lights, mobil=b.entry.name != "city-grid-0")
     return _plan("stationary_in_traffic", b, lanes, lights, dict(variant="jam", queue=n))
