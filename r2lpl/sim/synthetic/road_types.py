@@ -7,8 +7,7 @@
 - high_lateral_acceleration: the curved road's bends, or a junction turn taken on green;
 - high_magnitude_speed: the highway at 20-29 m/s among lane-changing traffic and cut-ins;
 - near_multiple_vehicles: dense multi-lane traffic;
-- changing_lane: a blocked or slow lane (cones, a broken-down car, a truck), a lane drop, an
-  on-ramp merge — the expert follows a centreline that moves to the neighbour lane;
+- changing_lane: `lane_change_types` (with the helpers here);
 - traversing_pickup_dropoff: past the lay-by with stopped, arriving and leaving cars;
 - traffic_jam: stationary_in_traffic's jam variant (a queue that starts moving, or not).
 """
@@ -20,10 +19,8 @@ import math
 
 import numpy as np
 
-from r2lpl.sim import geometry
 from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import types
-from r2lpl.sim.synthetic import behaviour
 from r2lpl.sim.synthetic import junction_types as jt
 from r2lpl.sim.synthetic import scenario_types as st
 from r2lpl.sim.synthetic import surroundings
@@ -127,7 +124,8 @@ def add_lead(b: st.WorldBuilder, path: int, s_ego: float, gap_m: float, speed_mp
     return v
 
 
-def _plan(scenario_type, b, lanes, lights, meta, reference=None) -> st.Plan:
+def plan(scenario_type, b, lanes, lights, meta, reference=None) -> st.Plan:
+    """The Plan of a road type's builder ``b``: its world under ``lights``, the route ``lanes``."""
     return st.Plan(scenario_type, b.entry, b.world(lights), list(lanes), reference, meta)
 
 
@@ -150,8 +148,8 @@ def stopping_with_lead(rng, catalog) -> st.Plan:
     b.reserve(lanes, s0 - 12.0, s0 + 160.0)
     lights = road_lights(b, rng)
     background(b, np.asarray(b.pose(path, s0 + 40.0)[:2]), rng, float(rng.uniform(20.0, 60.0)), lights)
-    return _plan("stopping_with_lead", b, lanes, lights,
-                 dict(lead_decel_mps2=round(decel, 2), brake_at_s=round(start, 2)))
+    return plan("stopping_with_lead", b, lanes, lights,
+                dict(lead_decel_mps2=round(decel, 2), brake_at_s=round(start, 2)))
 
 
 @st.register("following_lane_with_lead")
@@ -174,7 +172,7 @@ def following_lane_with_lead(rng, catalog) -> st.Plan:
     b.reserve(lanes, s0 - 12.0, s0 + 200.0)
     lights = road_lights(b, rng)
     background(b, np.asarray(b.pose(path, s0 + 50.0)[:2]), rng, float(rng.uniform(20.0, 60.0)), lights)
-    return _plan("following_lane_with_lead", b, lanes, lights, dict(lead_speed_mps=round(base, 2)))
+    return plan("following_lane_with_lead", b, lanes, lights, dict(lead_speed_mps=round(base, 2)))
 
 
 @st.register("behind_long_vehicle")
@@ -193,7 +191,7 @@ def behind_long_vehicle(rng, catalog) -> st.Plan:
     b.reserve(lanes, s0 - 12.0, s0 + 160.0)
     lights = road_lights(b, rng)
     background(b, np.asarray(b.pose(path, s0 + 40.0)[:2]), rng, float(rng.uniform(20.0, 60.0)), lights)
-    return _plan("behind_long_vehicle", b, lanes, lights, dict(long_vehicle=kind, bus_stop=bool(kw)))
+    return plan("behind_long_vehicle", b, lanes, lights, dict(long_vehicle=kind, bus_stop=bool(kw)))
 
 
 def _cut_in(b: st.WorldBuilder, path: int, s0: float, rng, v0: float) -> None:
@@ -247,7 +245,7 @@ def low_magnitude_speed(rng, catalog) -> st.Plan:
     center = np.asarray(b.pose(path, s0 + 20.0)[:2])
     surroundings.populate(b, center, 90.0, gap_mean_m=float(rng.uniform(3.0, 10.0)), gap_min_m=6.0, time_gap_s=0.1,
                           lights=lights, style="hesitant", mobil=False)
-    return _plan("low_magnitude_speed", b, lanes, lights, dict(queue=n))
+    return plan("low_magnitude_speed", b, lanes, lights, dict(queue=n))
 
 
 @st.register("high_magnitude_speed")
@@ -262,7 +260,7 @@ def high_magnitude_speed(rng, catalog) -> st.Plan:
     b.reserve(lanes, s0 - 15.0, s0 + 60.0)
     background(b, np.asarray(b.pose(path, s0 + 80.0)[:2]), rng, float(rng.uniform(30.0, 80.0)), radius=170.0,
                sources=10.0)
-    return _plan("high_magnitude_speed", b, lanes, {}, dict(speed_limit_mps=limit))
+    return plan("high_magnitude_speed", b, lanes, {}, dict(speed_limit_mps=limit))
 
 
 @st.register("near_multiple_vehicles")
@@ -280,7 +278,7 @@ def near_multiple_vehicles(rng, catalog) -> st.Plan:
     surroundings.settle_speeds(b, b.vehicles, lights)
     if rng.random() < 0.3:
         _cut_in(b, path, s0, rng, v0)
-    return _plan("near_multiple_vehicles", b, lanes, lights, dict(flow_factor=round(slow, 3)))
+    return plan("near_multiple_vehicles", b, lanes, lights, dict(flow_factor=round(slow, 3)))
 
 
 # ------------------------------------------------------------------------------ curves
@@ -305,7 +303,7 @@ def high_lateral_acceleration(rng, catalog) -> st.Plan:
         add_lead(b, path, s0, float(rng.uniform(35.0, 60.0)), v0, st.sample_driver(rng, "aggressive"),
                  st.sample_size(rng, "car"))
     background(b, np.asarray(b.pose(path, s0 + 60.0)[:2]), rng, float(rng.uniform(25.0, 60.0)), sources=4.0)
-    return _plan("high_lateral_acceleration", b, lanes, {}, dict(variant="curve"))
+    return plan("high_lateral_acceleration", b, lanes, {}, dict(variant="curve"))
 
 
 def _fast_turn(rng, catalog) -> st.Plan:
@@ -322,131 +320,7 @@ def _fast_turn(rng, catalog) -> st.Plan:
     b.set_ego(setup.path, max(s0, 3.0), v0)
     b.reserve(setup.lanes, 0.0, setup.stop_s + 60.0)
     surroundings.populate(b, setup.center, 90.0, gap_mean_m=float(rng.uniform(30.0, 60.0)), lights=lights)
-    return _plan("high_lateral_acceleration", b, setup.lanes, lights, dict(variant="junction_turn"))
-
-
-# ------------------------------------------------------------------------------ lane changes
-
-
-def lane_change_reference(road: maps_lib.RoadMap, start: list[str], target: list[str], s_from: float,
-                          s_to: float) -> maps_lib.ReferencePath:
-    """The target lanes' centreline shifted onto the start lanes before s_from, blended (quintic) to
-    the target by s_to (arcs along the target)."""
-    tgt = road.reference_path(target)
-    src = road.reference_path(start)
-    s_src, lat, _ = src.project(tgt.xy)
-    _, lat_t, _ = tgt.project(src.interpolate(s_src)[0])
-    h = tgt.heading
-    normal = np.stack([-np.sin(h), np.cos(h)], -1)
-    w = 1.0 - behaviour.quintic((tgt.s - s_from) / max(s_to - s_from, 1.0))[0]
-    xy = tgt.xy + (w * lat_t)[:, None] * normal
-    s = geometry.arc_length(xy)
-    lane_src, _, _ = road.assign_lanes(xy, maps_lib.polyline_heading(xy))
-    lane = np.where(w > 0.5, np.where(lane_src >= 0, lane_src, tgt.lane_index), tgt.lane_index)
-    return maps_lib.ReferencePath(xy=xy, heading=maps_lib.polyline_heading(xy), s=s, lane_index=lane)
-
-
-@st.register("changing_lane")
-def changing_lane(rng, catalog) -> st.Plan:
-    u = rng.random()
-    if u < 0.15:
-        return _merge(rng, catalog)
-    if u < 0.3:
-        return _lane_drop(rng, catalog)
-    b, lanes, path, v0, s0, limit = ego_on_lane(rng, catalog, MULTI_LANE_MAPS, (0.5, 0.9), need_neighbour=True)
-    road = b.road
-    start_lanes = lanes
-    if b.entry.name == "city-grid-0":
-        name = next(n for n, r in b.layout.routes.items() if r == lanes and n.endswith("_start"))
-        target = list(b.layout.routes[name.replace("_start", "")])
-    else:
-        key = st.lane_routes(road).chain_of[lanes[0]]
-        chains = st.lane_routes(road).chains
-        sides = [k for k in ((key[0], key[1], key[2] + 1), (key[0], key[1], key[2] - 1)) if k in chains]
-        target = list(chains[sides[int(rng.integers(len(sides)))]])
-    s0 = float(rng.uniform(5.0, max(6.0, 0.25 * b.reference(path).length)))
-    v0 = max(v0, 5.0)
-    x, y, _ = b.pose(path, s0)
-    tgt_ref = road.reference_path(target)
-    s0_t = float(tgt_ref.project(np.array([x, y]))[0])
-    begin = s0_t + v0 * float(rng.uniform(3.0, 5.5))
-    end = begin + max(25.0, v0 * float(rng.uniform(3.0, 5.0)))
-    if end + v0 * 12.0 > tgt_ref.length:
-        raise st.Redraw("target lane too short")
-    reference = lane_change_reference(road, start_lanes, target, begin, end)
-    ego_path = b.path(target, reference)
-    s_ego = float(reference.project(np.array([x, y]))[0])
-    b.set_ego(ego_path, s_ego, v0)
-    # why change: something slow or stopped in the ego's lane ahead
-    reason = str(rng.choice(["stopped", "cones", "slow"], p=[0.35, 0.35, 0.3]))
-    s_block = s0 + (end - s0_t) + float(rng.uniform(10.0, 40.0))
-    if reason == "slow":
-        add_lead(b, path, s0, s_block - s0, 0.45 * v0, st.long_vehicle_driver(rng, desired_speed_factor=0.5),
-                 st.sample_size(rng, "truck"))
-    else:
-        size = st.sample_size(rng, "car")
-        bx, by, bh = b.pose(path, s_block)
-        b.add_static(bx, by, bh, size, int(types.ObjectCategory.VEHICLE), "parked")
-        if reason == "cones":
-            surroundings.cones_across(b, path, s_block - 25.0, s_block - 6.0, -1.0 if _target_on_left(road, start_lanes, target)
-                                      else 1.0)
-    b.reserve(start_lanes, s0 - 10.0, s_block + 30.0)
-    b.reserve(target, s0_t - 12.0, s0_t + 25.0)
-    lights = road_lights(b, rng)
-    center = np.asarray(b.pose(path, s0 + 40.0)[:2])
-    background(b, center, rng, float(rng.uniform(25.0, 70.0)), lights)
-    return _plan("changing_lane", b, target, lights, dict(variant=reason, change_from_m=round(begin - s0_t, 1)),
-                 reference)
-
-
-def _target_on_left(road: maps_lib.RoadMap, start: list[str], target: list[str]) -> bool:
-    ref = road.reference_path(start)
-    c = road.lanes[road.lane_index[target[0]]].centerline
-    _, lat, _ = ref.project(c[:1])
-    return bool(lat[0] > 0)
-
-
-def _lane_drop(rng, catalog) -> st.Plan:
-    entry = catalog.pick(rng, ("lane-drop-0",))
-    b = st.WorldBuilder(entry, rng)
-    road, layout = entry.road, entry.layout
-    start = list(layout.routes["lane_change_left_start"])
-    target = list(layout.routes["main_straight"])
-    path = b.path(start)
-    limit = limit_on(road, target)
-    v0 = float(rng.uniform(0.55, 0.9)) * limit
-    taper_s = float(layout.meta["taper_start_m"])
-    s0 = float(rng.uniform(max(5.0, taper_s - v0 * 9.0), max(6.0, taper_s - v0 * 5.0)))
-    tgt_ref = road.reference_path(target)
-    x, y, _ = b.pose(path, s0)
-    s0_t = float(tgt_ref.project(np.array([x, y]))[0])
-    begin = s0_t + v0 * float(rng.uniform(2.5, 4.0))
-    end = min(begin + max(25.0, v0 * 3.5), taper_s + 20.0)
-    reference = lane_change_reference(road, start, target, begin, end)
-    ego_path = b.path(target, reference)
-    b.set_ego(ego_path, float(reference.project(np.array([x, y]))[0]), v0)
-    b.reserve(start, s0 - 10.0, s0 + 200.0)
-    b.reserve(target, s0_t - 12.0, s0_t + 20.0)
-    background(b, np.asarray([x + 60.0, y]), rng, float(rng.uniform(20.0, 60.0)))
-    return _plan("changing_lane", b, target, {}, dict(variant="lane_drop"), reference)
-
-
-def _merge(rng, catalog) -> st.Plan:
-    entry = catalog.pick(rng, ("merge-0",))
-    b = st.WorldBuilder(entry, rng)
-    road, layout = entry.road, entry.layout
-    route = st.extend(road, list(layout.routes["merge"]), 900.0)
-    path = b.path(route)
-    starts = st.lane_starts(road, route)
-    accel = starts[layout.meta["accel_lane"]]
-    limit = limit_on(road, [layout.meta["accel_lane"]])
-    v0 = float(rng.uniform(0.55, 0.85)) * limit
-    s0 = accel - float(rng.uniform(5.0, 30.0))
-    b.set_ego(path, s0, v0)
-    b.reserve(route, s0 - 15.0, s0 + 40.0)
-    x, y, _ = b.pose(path, accel + 40.0)
-    background(b, np.asarray([x, y]), rng, float(rng.uniform(20.0, 50.0)), sources=10.0)
-    return _plan("changing_lane", b, route, {}, dict(variant="merge"))
+    return plan("high_lateral_acceleration", b, setup.lanes, lights, dict(variant="junction_turn"))
 
 
 # ------------------------------------------------------------------------------ pick-up zone
@@ -492,7 +366,7 @@ def traversing_pickup_dropoff(rng, catalog) -> st.Plan:
     surroundings.populate(b, center, 120.0, gap_mean_m=float(rng.uniform(25.0, 60.0)),
                           lane_filter=lambda lane: not lane.lane_id.startswith("layby"))
     surroundings.crosswalk_pedestrians(b, center, 150.0, float(rng.uniform(0.3, 1.5)))
-    return _plan("traversing_pickup_dropoff", b, lanes, {}, dict(stopped_in_bay=n_stopped))
+    return plan("traversing_pickup_dropoff", b, lanes, {}, dict(stopped_in_bay=n_stopped))
 
 
 # ------------------------------------------------------------------------------ jams
@@ -529,4 +403,4 @@ def traffic_jam(rng, catalog) -> st.Plan:
     center = np.asarray(b.pose(path, s0 + 20.0)[:2])
     surroundings.populate(b, center, 110.0, gap_mean_m=float(rng.uniform(4.0, 20.0)), gap_min_m=6.0, time_gap_s=0.2,
                           lights=lights, mobil=b.entry.name != "city-grid-0")
-    return _plan("stationary_in_traffic", b, lanes, lights, dict(variant="jam", queue=n))
+    return plan("stationary_in_traffic", b, lanes, lights, dict(variant="jam", queue=n))

@@ -33,7 +33,7 @@ from r2lpl.sim import planners as planners_lib
 from r2lpl.sim import runner, types
 from r2lpl.sim.synthetic import catalog as catalog_lib
 from r2lpl.sim.synthetic import expert, scenario_types, situations
-from r2lpl.sim.synthetic import junction_types, road_types  # noqa: F401  (they register their scenario types)
+from r2lpl.sim.synthetic import junction_types, lane_change_types, road_types  # noqa: F401  (they register their scenario types)
 from r2lpl.sim.synthetic import traffic as traffic_lib
 
 CURRENT_STEP = 20  # 2 s of history at 0.1 s (METRICS.md)
