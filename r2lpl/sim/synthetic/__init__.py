@@ -1,6 +1,6 @@
 """r2lpl.sim.synthetic: the seeded synthetic world (the embedded default scenario source).
 
-Public API — road layouts (`layouts`, `intersections`):
+Public API — road layouts (`layouts`, `road_layouts`, `intersections`):
 - `Layout`: a `types.MapData` plus named routes, crosswalks, walkways, stop lines, signal
   groups and `meta`.
 - `make_straight_road`, `make_curved_road`, `make_lane_drop`, `make_merge`,
@@ -20,8 +20,8 @@ from r2lpl.sim.synthetic.intersections import (
     traffic_light_cycle,
 )
 from r2lpl.sim.synthetic.catalog import CATALOG_MAP_IDS, layout_catalog
-from r2lpl.sim.synthetic.layouts import (
-    Layout,
+from r2lpl.sim.synthetic.layouts import Layout
+from r2lpl.sim.synthetic.road_layouts import (
     make_curved_road,
     make_lane_drop,
     make_merge,

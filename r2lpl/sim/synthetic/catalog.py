@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from r2lpl.sim.synthetic import intersections, layouts
+from r2lpl.sim.synthetic import intersections, layouts, road_layouts
 
 
 def _catalog_makers() -> dict[str, tuple[Callable[..., layouts.Layout], dict[str, Any]]]:
@@ -17,14 +17,14 @@ def _catalog_makers() -> dict[str, tuple[Callable[..., layouts.Layout], dict[str
         "city-grid-0": (intersections.make_city_grid, {}),
         "four-way-0": (intersections.make_four_way, {}),
         "t-junction-0": (intersections.make_t_junction, {}),
-        "highway-0": (layouts.make_straight_road, dict(lanes_per_direction=3, speed_limit_mps=29.0,
-                                               length_m=1000.0, sidewalks=False)),
-        "straight-0": (layouts.make_straight_road, dict(lanes_per_direction=2, length_m=500.0,
-                                                speed_limit_mps=15.0, sidewalks=True)),
-        "curves-0": (layouts.make_curved_road, dict(min_radius_m=15.0)),
-        "merge-0": (layouts.make_merge, dict(lanes=2)),
-        "lane-drop-0": (layouts.make_lane_drop, {}),
-        "pickup-0": (layouts.make_pickup_dropoff, {}),
+        "highway-0": (road_layouts.make_straight_road, dict(lanes_per_direction=3, speed_limit_mps=29.0,
+                                                    length_m=1000.0, sidewalks=False)),
+        "straight-0": (road_layouts.make_straight_road, dict(lanes_per_direction=2, length_m=500.0,
+                                                     speed_limit_mps=15.0, sidewalks=True)),
+        "curves-0": (road_layouts.make_curved_road, dict(min_radius_m=15.0)),
+        "merge-0": (road_layouts.make_merge, dict(lanes=2)),
+        "lane-drop-0": (road_layouts.make_lane_drop, {}),
+        "pickup-0": (road_layouts.make_pickup_dropoff, {}),
     }
 
 
