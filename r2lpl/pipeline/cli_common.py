@@ -56,7 +56,8 @@ def config_options(cls: type, skip: tuple[str, ...] = ()) -> Callable[[Callable]
         def command(**kwargs: Any) -> Any:
             values = {name: kwargs.pop(name) for name, *_ in rows}
             given = [f"{name}={value}" for name, value in values.items() if value is not None]
-            return fn(**kwargs, overrides=given + list(kwargs.pop("set_") or ()))
+            given += list(kwargs.pop("set_") or ())
+            return fn(**kwargs, overrides=given)
 
         params = own + added
         command.__signature__ = sig.replace(parameters=params)
