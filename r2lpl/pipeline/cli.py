@@ -13,7 +13,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from r2lpl.pipeline import cli_common
-from r2lpl.tasks import pretrain as pretrain_lib
 
 app = cli_common.app  # the `r2lpl` entry point (pyproject.toml)
 console, out_console, _fail = cli_common.console, cli_common.out_console, cli_common.fail
@@ -361,9 +360,18 @@ def _print_r2(s: dict, title: str) -> None:
     out_console.print(t)
 
 
-@app.command()
-@cli_common.config_options(pretrain_lib.PretrainConfig, skip=("scenarios", "train", "base_checkpoint"))
-def pretrain(
+@app.command(add_help_option=False, context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def pretrain(ctx: typer.Context) -> None:
+    """Pretrain the base policy on expert states (METHOD.md §3); its options: `r2lpl pretrain --help`."""
+    def config_type() -> type:
+        from r2lpl.tasks import pretrain as pretrain_lib
+
+        return pretrain_lib.PretrainConfig
+
+    cli_common.run_config_command(ctx, _pretrain, config_type, skip=("scenarios", "train", "base_checkpoint"))
+
+
+def _pretrain(
     scenarios: Annotated[pathlib.Path, typer.Option(help="Training scenario set folder (FORMAT.md).")],
     out: Annotated[pathlib.Path, typer.Option(help="Folder for anchors.npz, planner.pt, pretrain.json.")],
     val_scenarios: Annotated[Optional[pathlib.Path], typer.Option(
@@ -375,15 +383,19 @@ def pretrain(
     """Pretrain the base policy on expert states: anchor library, samples, training (METHOD.md §3).
     The options below --workers are the pipeline's `pretrain` section (`r2lpl config pretrain`)."""
     from r2lpl.pipeline import config as config_lib
+    from r2lpl.tasks import pretrain as pretrain_lib
 
     try:
-        cfg = config_lib.section_from(pretrain_lib.PretrainConfig, {"scenarios": {"path": str(scenarios),
-                                                                                  "workers": workers}},
+        cfg = config_lib.section_from("pretrain", {"scenarios": {"path": str(scenarios), "workers": workers}},
                                       overrides, "r2lpl pretrain")
     except config_lib.ConfigError as e:
         _fail(str(e))
     if cfg.base_checkpoint:
         _fail("r2lpl pretrain: base_checkpoint starts a run from a trained base; this command trains one")
+    try:
+        pretrain_lib.train_config(cfg)  # a bad train.* field: refused before any work
+    except ValueError as e:
+        _fail(f"r2lpl pretrain: {e}")
     train_set = _read_set(scenarios)
     val_set = None
     if val_scenarios:  # the same folder is read once: its maps are then built once

@@ -1,5 +1,5 @@
 """What every `r2lpl` command shares: the root Typer app, the consoles, the one-line error, and
-`config_options` (a command's options taken from a stage config type)."""
+commands whose options are a stage config type's fields (`config_options`, `run_config_command`)."""
 
 from __future__ import annotations
 
@@ -65,3 +65,14 @@ def config_options(cls: type, skip: tuple[str, ...] = ()) -> Callable[[Callable]
         return command
 
     return decorate
+
+
+def run_config_command(ctx: typer.Context, fn: Callable, config_type: Callable[[], type],
+                       skip: tuple[str, ...] = ()) -> None:
+    """Run ``fn`` on the words after the command's name, as a command whose options are built
+    now (`config_options`) from the config class ``config_type()`` returns. So a command that is
+    not run never imports its config type, nor what that imports (the pretrain section brings
+    the simulator and numba: ~2 s of CPU for every `r2lpl` start). Exits as the command does."""
+    command = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    command.command(help=fn.__doc__)(config_options(config_type(), skip)(fn))
+    command(args=list(ctx.args), prog_name=ctx.command_path)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -327,17 +328,21 @@ def section_of(name: str, stored: dict[str, Any] | None) -> Any:
     return pydantic.TypeAdapter(SECTIONS[name]).validate_python(stored or {})
 
 
-def section_from(cls: type, values: dict[str, Any], overrides: list[str] | tuple[str, ...], source: str) -> Any:
-    """A section's config type from ``values``, then ``field=value`` overrides (YAML values, as
-    ``--set section.field=value`` without the section); a bad one is refused in one line naming
-    ``source`` and the field (`ConfigError`)."""
+def section_from(name: str, values: dict[str, Any], overrides: list[str] | tuple[str, ...], source: str) -> Any:
+    """Section ``name`` (its config type) from ``values``, then ``field=value`` overrides (YAML
+    values, as ``--set section.field=value`` without the section); a bad or unknown field is
+    refused in one line naming ``source`` and the field (`ConfigError`), as in a run config."""
     over = parse_overrides(list(overrides))
     try:
-        return pydantic.TypeAdapter(cls).validate_python(_merge(values, over))
+        return getattr(_section_model(name).model_validate({name: _merge(values, over)}), name)
     except pydantic.ValidationError as e:
         raise ConfigError(_one_line(e, source)) from None
-    except ValueError as e:  # a relation the type's own __post_init__ checks
-        raise ConfigError(f"{source}: {e}") from None
+
+
+@functools.lru_cache(maxsize=None)
+def _section_model(name: str) -> type[pydantic.BaseModel]:
+    # a model of the one section, with RunConfig's rules (an unknown field is an error)
+    return pydantic.create_model(f"{name}_section", __config__=RunConfig.model_config, **{name: (SECTIONS[name], ...)})
 
 
 def fields_of(cls: type) -> list[tuple[str, str, Any, str]]:

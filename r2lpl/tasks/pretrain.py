@@ -104,9 +104,12 @@ def expert_samples_of(scenario_set, library, cfg: PretrainConfig, perturbed: boo
 def train_config(cfg: PretrainConfig) -> Any:
     """model.train.TrainConfig from the section: the planner preset's schedule
     (`train.preset_train_config`), the section's named fields where given, then ``train:``
-    passed through (an unknown field there is refused by TrainConfig)."""
+    passed through (a field TrainConfig does not have is refused in one line)."""
     from r2lpl.model import train
 
+    unknown = sorted(set(cfg.train) - {f.name for f in dataclasses.fields(train.TrainConfig)})
+    if unknown:
+        raise ValueError(f"pretrain.train: unknown field {unknown[0]!r}: give fields of model.train.TrainConfig")
     ours = {"epochs": cfg.epochs, "batch_size": cfg.batch_size, "lr": cfg.learning_rate, "seed": cfg.seed}
     return train.preset_train_config(cfg.preset, **{**ours, **cfg.train})
 

@@ -63,6 +63,34 @@ def test_evaluate_refuses_an_unknown_planner(scenario_dir, tmp_path) -> None:
     assert res.exit_code == 2 and "unknown planner 'magic'" in res.output
 
 
+def test_pretrain_options_are_the_pretrain_sections_fields_with_their_defaults() -> None:
+    from r2lpl import configs
+    from r2lpl.tasks import pretrain
+
+    res = runner.invoke(cli.app, ["pretrain", "--help"], env={"COLUMNS": "400"})
+    assert res.exit_code == 0, res.output
+    for name, _, default, text in configs.describe(pretrain.PretrainConfig):
+        if name not in ("scenarios", "train", "base_checkpoint"):
+            assert f"--{name.replace('_', '-')}" in res.output and f"default {default!r}" in res.output, name
+            assert text[1:] in res.output, name
+    assert "--set" in res.output
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--epochs", "0"], "field 'pretrain.epochs': Input should be greater than or equal to 1, got 0"),
+    (["--target-strategy", "nearest"], "field 'pretrain.target_strategy'"),
+    (["--set", "train.no_such_field=1"], "pretrain.train: unknown field 'no_such_field'"),
+    (["--set", "batch_sise=8"], "field 'pretrain.batch_sise': unknown field"),
+    (["--set", "base_checkpoint=x.pt"], "base_checkpoint starts a run from a trained base"),
+])
+def test_pretrain_refuses_a_bad_field_in_one_line_naming_it(scenario_dir, tmp_path, args, says) -> None:
+    res = runner.invoke(cli.app, ["pretrain", "--scenarios", str(scenario_dir), "--out", str(tmp_path / "o"),
+                                  "--preset", "tiny", *args], terminal_width=400)
+    assert res.exit_code == 2, res.output
+    assert says in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "o").exists()
+
+
 def test_render_draws_a_scenario_with_a_rollout(scenario_dir, tmp_path) -> None:
     png = tmp_path / "s0.png"
     res = runner.invoke(cli.app, ["render", "--scenarios", str(scenario_dir), "--scenario-id", "s0",
