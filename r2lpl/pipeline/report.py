@@ -136,7 +136,7 @@ def round_diagnostics_rows(cat, run: str) -> list[dict]:
     return rows(cat, "SELECT round, kept_targets, distinct_teachers, " + ", ".join(f"100 * {c} AS {c}" for c in pct)
                 + ", q_y_entropy, median_positives, der_target_entropy, stored_response_entropy, "
                 "expert_pick_distance_m_before, expert_pick_distance_m_after, kept_near, kept_recoverable, kept_far, "
-                "discarded_no_valid_anchor, discarded_low_best_score, held_out_scenarios "
+                "discarded_no_valid_anchor, discarded_low_best_score, discarded_class_not_retrieved, held_out_scenarios "
                 "FROM round_diagnostics WHERE run = $run ORDER BY round", run=run)
 
 

@@ -28,7 +28,7 @@ METRIC_NAMES = (
 REASONS = ("failure", "risk", "conflict")  # METHOD.md §4 event types, in primary-reason priority order
 STATE_CLASSES = ("near", "recoverable", "far")  # METHOD.md §5.1 deviation classes
 # targets.discard_reason values (tasks.retrieve.UNRECOVERABLE_REASONS; a test checks they agree)
-DISCARD_REASONS = ("no_valid_anchor", "no_expert_future", "low_best_score")
+DISCARD_REASONS = ("no_valid_anchor", "no_expert_future", "low_best_score", "class_not_retrieved")
 TOP_ANCHORS = 32  # policy candidates recorded per rollout step (model.policy.PolicyOutput.top_index)
 
 
@@ -176,7 +176,8 @@ TARGETS = _schema("targets", "One row per mined frame after retrieval: the R² t
     _f("num_valid", pa.int32(), "Candidates with Q > 0 (METHOD.md §5.3)."),
     _f("discarded", pa.bool_(), "True when the frame gives no target (discard_reason): kept here only to be counted."),
     _f("discard_reason", pa.string(), "Why it was discarded: no_valid_anchor | no_expert_future | low_best_score "
-       "(y* <= retrieve.min_best_score, the code's frame filter); NULL if kept.", True),
+       "(y* <= retrieve.min_best_score, the code's frame filter) | class_not_retrieved (its state class is "
+       "not in retrieve.classes); NULL if kept.", True),
     _f("mode", pa.string(), "Retrieval mode: r2 (METHOD.md §5) | road (RoaD-style: the log re-anchored)."),
     *_targets(),
     _f("best_q", pa.float64(), "Q of the teacher (the best target anchor); NULL in road mode or when discarded.", True),

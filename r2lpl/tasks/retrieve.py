@@ -46,7 +46,9 @@ MODES = typing.get_args(Mode)
 NO_VALID_ANCHOR = "no_valid_anchor"  # every preselected anchor has Q = 0
 NO_EXPERT_FUTURE = "no_expert_future"  # RoaD mode: the log has no future at this step
 LOW_BEST_SCORE = "low_best_score"  # y* <= min_best_score: the code's frame filter
-UNRECOVERABLE_REASONS = (NO_VALID_ANCHOR, NO_EXPERT_FUTURE, LOW_BEST_SCORE)
+CLASS_NOT_RETRIEVED = "class_not_retrieved"  # the state's class is not in RetrievalConfig.classes
+UNRECOVERABLE_REASONS = (NO_VALID_ANCHOR, NO_EXPERT_FUTURE, LOW_BEST_SCORE, CLASS_NOT_RETRIEVED)
+StateClass = Literal["near", "recoverable", "far"]  # RecoverabilityClass by name (storage.schemas.STATE_CLASSES)
 Controller = Literal["lqr-batch", "lqr", "none"]
 CONTROLLERS = typing.get_args(Controller)
 SCORE_HORIZON_STEPS = 40  # 4 s of logged futures at 0.1 s are needed beyond "now"
@@ -69,6 +71,10 @@ class RetrievalConfig:
 
     mode: Annotated[Mode, configs.field(
         "r2: retrieved targets | road: the log re-anchored (RoaD-style SFT, the ablation)")] = "r2"
+    classes: Annotated[tuple[StateClass, ...], configs.field(
+        "(ours) deviation classes given a target; a mined state of another class is discarded "
+        "(class_not_retrieved) before preselection. METHOD.md: all three", min_length=1)] = (
+        "near", "recoverable", "far")
     # 1. deviation classes (inclusive bounds)
     near_position_m: Annotated[float, configs.field("[m] near: position deviation at most this ...")] = 1.0
     near_heading_deg: Annotated[float, configs.field("[deg] ... heading deviation at most this ...")] = 15.0
@@ -235,6 +241,11 @@ def deviation_class(dev: Deviation, cfg: RetrievalConfig = RetrievalConfig()) ->
     rec = (pos <= cfg.recoverable_position_m) & (head <= np.deg2rad(cfg.recoverable_heading_deg))
     return np.where(near, RecoverabilityClass.NEAR,
                     np.where(rec, RecoverabilityClass.RECOVERABLE, RecoverabilityClass.FAR)).astype(np.int64)
+
+
+def retrieves_class(cls: RecoverabilityClass, cfg: RetrievalConfig = RetrievalConfig()) -> bool:
+    """Whether a state of deviation class ``cls`` is given a target (``cfg.classes``; METHOD.md: every class)."""
+    return RecoverabilityClass(cls).name.lower() in cfg.classes
 
 
 # ----------------------------------------------------------------------------- 2. preselection
@@ -407,6 +418,9 @@ def retrieve_target(scene: SceneState, library: anchors_lib.AnchorLibrary,
     # 1. deviation from the log at the same time
     dev = scene_deviation(scene)
     cls = RecoverabilityClass(int(deviation_class(dev, cfg)))
+    if not retrieves_class(cls, cfg):
+        return Unrecoverable(CLASS_NOT_RETRIEVED, f"{cls.name.lower()} state: not in classes {cfg.classes}", cls,
+                             dev, 0)
     # 2. preselection
     anchors_map = anchors_lib.to_map_frame(library.poses, scene.ego_state[:3])  # (K, 20, 3)
     ids = preselect_anchors(anchors_map, scene.route, scene.road_map, library.stop_index, cfg)
@@ -443,6 +457,9 @@ def road_target(scene: SceneState, library: anchors_lib.AnchorLibrary, cfg: Retr
     preselection and no Q filter. Without a logged future the frame is unrecoverable."""
     dev = scene_deviation(scene)
     cls = RecoverabilityClass(int(deviation_class(dev, cfg)))
+    if not retrieves_class(cls, cfg):
+        return Unrecoverable(CLASS_NOT_RETRIEVED, f"{cls.name.lower()} state: not in classes {cfg.classes}", cls,
+                             dev, 0)
     expert_poses, expert_valid = scene.expert_at_anchor_times()
     if not (scene.expert_valid[0] and expert_valid.any()):
         return Unrecoverable(NO_EXPERT_FUTURE, "no logged expert future at this step", cls, dev, 0)

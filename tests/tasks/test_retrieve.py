@@ -199,7 +199,7 @@ def test_a_frame_with_no_valid_anchor_is_discarded_and_counted(road) -> None:
     counts = retrieve_rollout.count_outcomes([out, ok, out])
     assert counts.mined == 3 and counts.retrieved == 1
     assert counts.unrecoverable == {retrieve.NO_VALID_ANCHOR: 2, retrieve.NO_EXPERT_FUTURE: 0,
-                                    retrieve.LOW_BEST_SCORE: 0}
+                                    retrieve.LOW_BEST_SCORE: 0, retrieve.CLASS_NOT_RETRIEVED: 0}
     assert sum(counts.by_class.values()) == 1
 
 
@@ -218,6 +218,28 @@ def test_a_frame_whose_best_score_is_at_most_the_floor_is_dropped_and_counted(ro
     assert schemas.DISCARD_REASONS == retrieve.UNRECOVERABLE_REASONS  # the catalog view counts each
     counts = retrieve_rollout.count_outcomes([at_floor, below])
     assert counts.retrieved == 1 and counts.unrecoverable[retrieve.LOW_BEST_SCORE] == 1
+
+
+@pytest.mark.parametrize("mode", ["r2", "road"])
+def test_a_state_of_a_class_left_out_of_retrieve_classes_is_discarded_before_preselection(road, mode) -> None:
+    scen = scenes.straight_scenario("log", speed_mps=10.0)
+    on_log = retrieve_rollout.restore_scene(scen, 40, log_state(scen, 40), road_map=road)
+    # 6 m behind the log on lane 1 (6.9 m away): far
+    off_log = retrieve_rollout.restore_scene(scen, 40, log_state(scen, 40) + np.array([-6.0, 3.5, 0, 0, 0, 0, 0]),
+                                             road_map=road)
+    every = retrieve.RetrievalConfig(mode=mode)
+    no_far = retrieve.RetrievalConfig(mode=mode, classes=("near", "recoverable"))
+    assert isinstance(retrieve.retrieve_target(off_log, fan_library(), every), retrieve.RetrievedTarget)
+    out = retrieve.retrieve_target(off_log, fan_library(), no_far)
+    assert isinstance(out, retrieve.Unrecoverable) and out.reason == retrieve.CLASS_NOT_RETRIEVED
+    assert out.recoverability == C.FAR and out.num_preselected == 0
+    assert out.detail == "far state: not in classes ('near', 'recoverable')"
+    near = retrieve.retrieve_target(on_log, fan_library(), no_far)
+    assert isinstance(near, retrieve.RetrievedTarget) and near.recoverability == C.NEAR
+    assert near.anchor_ids.tolist() == retrieve.retrieve_target(on_log, fan_library(), every).anchor_ids.tolist()
+    counts = retrieve_rollout.count_outcomes([out, near])
+    assert counts.retrieved == 1 and counts.unrecoverable[retrieve.CLASS_NOT_RETRIEVED] == 1
+    assert schemas.DISCARD_REASONS == retrieve.UNRECOVERABLE_REASONS  # the catalog view counts each
 
 
 def test_the_target_before_a_collision_brakes_or_swerves_and_is_feasible(road) -> None:
@@ -293,6 +315,10 @@ def test_bad_config_values_fail_with_one_line() -> None:
         retrieve.RetrievalConfig(mode="nearest")
     with pytest.raises(ValueError, match="controller"):
         retrieve.RetrievalConfig(controller="perfect")
+    with pytest.raises(ValueError, match="retrieval classes"):
+        retrieve.RetrievalConfig(classes=("near", "nearby"))
+    with pytest.raises(ValueError, match="retrieval classes"):
+        retrieve.RetrievalConfig(classes=())
 
 
 def test_road_mode_without_a_logged_future_is_unrecoverable(road) -> None:
