@@ -207,12 +207,22 @@ def stop_entries(entries: dict[str, dict]) -> list[int]:
         if is_alive(e):
             stop_pid(int(e["pid"]))
             stopped.append(int(e["pid"]))
-        elif e.get("started") is not None:
+        elif e.get("started") is not None and not names_another_process(e):
             try:  # the group leader is gone; its group (uvicorn, flow runs) may not be
                 os.killpg(int(e["pid"]), signal.SIGKILL)
             except (ProcessLookupError, PermissionError):
                 pass
     return stopped
+
+
+def names_another_process(e: dict) -> bool:
+    """Whether the entry's pid is now a different process (another start time): then the old
+    group is gone too (Linux reuses no pid while a group or session of that id remains), and a
+    group of that id is the new process's own, never to be stopped."""
+    try:
+        return abs(psutil.Process(int(e["pid"])).create_time() - float(e["started"])) >= 1.0
+    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        return False
 
 
 def pids_files(home: pathlib.Path) -> list[pathlib.Path]:

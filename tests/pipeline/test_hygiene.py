@@ -121,7 +121,8 @@ def test_clean_stale_stops_what_a_dead_owner_left_and_spares_a_live_one(tmp_path
         servers.write_pids(home / "old-3.pids", {servers.OWNER: _dead_pid(), "server": reused})
         assert servers.clean_stale(home) == [orphan.pid]
         assert orphan.wait(timeout=10) is not None
-        assert kept.poll() is None
+        with pytest.raises(subprocess.TimeoutExpired):  # not killed, not even a moment later (its own group)
+            kept.wait(timeout=1)
         assert sorted(p.name for p in home.iterdir()) == ["flow-2.pids"]
         assert servers.stop_all(home) == [kept.pid]  # `serve --stop`: every file, live owner or not
         assert kept.wait(timeout=10) is not None and not list(home.iterdir())
