@@ -14,7 +14,8 @@ Depends on nothing else of ours (stdlib, pyarrow, duckdb only).
 - ``drive_log`` (``DriveLog``, ``Boxes``, ``MapLayers``) and ``mcap_log`` (``write_drive``, ``read_drive``):
   one drive as arrays and as an MCAP file (imported where used: they bring protobuf).
 - ``views``: the session views over the Parquet tables (``view_sql``, ``damage``,
-  ``create_views``) and ``DERIVED_VIEWS`` (SQL views over those: ``round_diagnostics``).
+  ``create_views``) and ``DERIVED_VIEWS`` (SQL views over those: ``round_diagnostics``,
+  ``pick_consistency``).
 """
 
 from r2lpl.storage import catalog, catalog_file, processes, resume, schemas, sql, store, views

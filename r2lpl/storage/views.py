@@ -15,6 +15,11 @@ scores do — teacher concentration of the kept targets (the most frequent teach
 the ten most frequent's), frames per class, primary reason and discard reason, joined with the
 train stage's ``train_diagnostics`` row (entropy of q^Y and of the DER targets, top-1 and pick
 distance before and after training, held-out top-1).
+
+``pick_consistency`` (issue 19): per run and round, over the round's rollout (which drives
+π_{r−1}, ``policy_round``): the share of consecutive planned steps whose executed anchor
+changes, the mean probability of the executed anchor, and the mean and 95th percentile of
+|Δ acceleration| / Δt between consecutive steps [m/s³].
 """
 
 from __future__ import annotations
@@ -54,10 +59,31 @@ SELECT coalesce(c.run, d.run) AS run, coalesce(c.round, d.round) AS round, c.min
 FROM counts c LEFT JOIN concentration k ON k.run = c.run AND k.round = c.round
 FULL JOIN train_diagnostics d ON d.run = c.run AND d.round = c.round
 """
+# rollout_steps.ego_state is (x, y, heading, speed, accel, steering, steering rate): SQL's 1-based index
+# of the longitudinal acceleration (sim.controller.StateIndex.ACCELERATION + 1; storage imports no sim)
+_EGO_ACCEL = 5
+PICK_CONSISTENCY_SQL = f"""
+WITH steps AS (
+    SELECT run, round, anchor_index, anchor_probability, time_s, ego_state[{_EGO_ACCEL}] AS accel,
+           lag(anchor_index) OVER w AS prev_anchor, lag(ego_state[{_EGO_ACCEL}]) OVER w AS prev_accel,
+           lag(time_s) OVER w AS prev_time
+    FROM rollout_steps WHERE anchor_index IS NOT NULL
+    WINDOW w AS (PARTITION BY run, round, scenario_id ORDER BY step)),
+     pairs AS (SELECT *, abs(accel - prev_accel) / (time_s - prev_time) AS jerk FROM steps
+               WHERE prev_anchor IS NOT NULL AND time_s > prev_time)
+SELECT run, round, round - 1 AS policy_round, count(*) AS step_pairs,
+       avg(CAST(anchor_index <> prev_anchor AS DOUBLE)) AS pick_switch_share,
+       CAST(avg(anchor_probability) AS DOUBLE) AS mean_pick_probability,
+       avg(jerk) AS mean_abs_jerk_mps3, quantile_cont(jerk, 0.95) AS p95_abs_jerk_mps3
+FROM pairs GROUP BY run, round
+"""
 DERIVED_VIEWS: dict[str, tuple[str, tuple[str, ...]]] = {
     # per round: teacher concentration (top-1 / top-10 share of the kept targets' teachers),
     # frames per class, reason and discard reason, and the train stage's diagnostics
     "round_diagnostics": (ROUND_DIAGNOSTICS_SQL, ("targets", "train_diagnostics")),
+    # per round's rollout (it drives pi_{r-1}): how often and how far the executed pick jumps
+    # between consecutive steps, and how sure it is: a comfort loss shows here first
+    "pick_consistency": (PICK_CONSISTENCY_SQL, ("rollout_steps",)),
 }
 
 

@@ -384,3 +384,46 @@ def test_the_round_diagnostics_view_gives_teacher_shares_counts_and_the_train_fi
     assert r1["q_y_entropy"] == 0.5 and r1["expert_top1_before"] == 0.3 and r1["expert_top1_after"] == 0.2
     assert r2["teacher_top1_share"] == pytest.approx(1 / 12) and r2["teacher_top10_share"] == pytest.approx(10 / 12)
     assert r2["kept_recoverable"] == 12 and r2["num_trained"] is None  # no train file for round 2
+
+
+def _zero(t: pa.DataType):
+    """A filler value of a non-nullable column the test does not look at."""
+    if pa.types.is_boolean(t):
+        return False
+    if pa.types.is_string(t):
+        return ""
+    if pa.types.is_list(t):
+        return []
+    return 0
+
+
+def _rollout_rows(scenario_id: str, anchors: list, accel_mps2: list, probability: float) -> list[dict]:
+    rows = []
+    for step, (a, acc) in enumerate(zip(anchors, accel_mps2)):
+        row = {f.name: None if f.nullable else _zero(f.type) for f in schemas.SCHEMAS["rollout_steps"]}
+        row.update(scenario_id=scenario_id, scenario_type="merge", step=step, time_s=0.1 * step,
+                   ego_state=[0.0, 0.0, 0.0, 5.0, acc, 0.0, 0.0], anchor_index=a,
+                   anchor_probability=None if a is None else probability)
+        rows.append(row)
+    return rows
+
+
+def test_the_pick_consistency_view_gives_switches_confidence_and_jerk_per_rollout(tmp_path) -> None:
+    store = store_lib.Store(tmp_path)
+    cat = catalog_lib.Catalog(tmp_path)
+    cat.init()
+    # round 2's rollout (pi_1): scenario a switches once in 3 step pairs, its acceleration steps
+    # 0 -> 0.1 -> 0.3 -> 0.3 m/s^2 (jerk 1, 2, 0 m/s^3); scenario b keeps its pick and accelerates
+    # evenly (jerk 1, 1); a step with no anchor (another planner) is left out, and no pair spans
+    # two scenarios
+    rows = (_rollout_rows("a", [1, 1, 2, 2], [0.0, 0.1, 0.3, 0.3], 0.5)
+            + _rollout_rows("b", [7, 7, 7, None], [0.2, 0.3, 0.4, 9.0], 0.25))
+    table = schemas.conform("rollout_steps", pa.Table.from_pylist(rows, schema=schemas.SCHEMAS["rollout_steps"]))
+    f = store.write_parquet(store.artifact_path("demo", 2, "rollout", "rollout_steps", "0"), table)
+    cat.register_artifact("demo", 2, "rollout", "0", "rollout_steps", f, "parquet", "k1", "v0")
+    (r,) = cat.query("SELECT * FROM pick_consistency").to_pylist()
+    assert (r["run"], r["round"], r["policy_round"], r["step_pairs"]) == ("demo", 2, 1, 5)
+    assert r["pick_switch_share"] == pytest.approx(1 / 5)
+    assert r["mean_pick_probability"] == pytest.approx((3 * 0.5 + 2 * 0.25) / 5)  # at the later step of each pair
+    assert r["mean_abs_jerk_mps3"] == pytest.approx((1 + 2 + 0 + 1 + 1) / 5)
+    assert r["p95_abs_jerk_mps3"] == pytest.approx(1.8)  # linear between 1 and 2 at 0.95 of 4 intervals
