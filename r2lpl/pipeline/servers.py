@@ -187,13 +187,16 @@ def read_pids(path: pathlib.Path) -> dict[str, dict]:
     return {k: (v if isinstance(v, dict) else {"pid": v}) for k, v in data.items() if v}
 
 
+def _started_as(p: psutil.Process, e: dict) -> bool:
+    """Whether ``p`` is the process the entry recorded: its start time (where recorded) within 1 s."""
+    return e.get("started") is None or abs(p.create_time() - float(e["started"])) < 1.0
+
+
 def is_alive(e: dict) -> bool:
     """Whether the process an entry names still runs (the same process, not a reused pid)."""
     try:
         p = psutil.Process(int(e["pid"]))
-        if p.status() == psutil.STATUS_ZOMBIE:
-            return False
-        return e.get("started") is None or abs(p.create_time() - float(e["started"])) < 1.0
+        return p.status() != psutil.STATUS_ZOMBIE and _started_as(p, e)
     except (psutil.NoSuchProcess, psutil.AccessDenied):
         return False
 
@@ -220,7 +223,7 @@ def names_another_process(e: dict) -> bool:
     group is gone too (Linux reuses no pid while a group or session of that id remains), and a
     group of that id is the new process's own, never to be stopped."""
     try:
-        return abs(psutil.Process(int(e["pid"])).create_time() - float(e["started"])) >= 1.0
+        return not _started_as(psutil.Process(int(e["pid"])), e)
     except (psutil.NoSuchProcess, psutil.AccessDenied):
         return False
 
