@@ -35,8 +35,7 @@ def candidate_scores(row: dict, scenario: types.Scenario, road_map: maps_lib.Roa
     y (C,), the scene) — the numbers the stored top-256 target was cut from (mode r2)."""
     state = np.asarray(row["ego_state"], np.float64)
     scene = retrieve_rollout.restore_scene(scenario, int(row["step"]), state, road_map=road_map)
-    dev = retrieve_lib.scene_deviation(scene)
-    cls = retrieve_lib.RecoverabilityClass(int(retrieve_lib.deviation_class(dev, cfg)))
+    _, cls, _ = retrieve_lib.classify_scene(scene, cfg)  # step 1 (a kept row's class was retrieved)
     anchors_map = anchors_lib.to_map_frame(library.poses, state[:3])
     ids = retrieve_lib.preselect_anchors(anchors_map, scene.route, scene.road_map, library.stop_index, cfg)
     cand = anchors_map[ids]

@@ -243,11 +243,6 @@ def deviation_class(dev: Deviation, cfg: RetrievalConfig = RetrievalConfig()) ->
                     np.where(rec, RecoverabilityClass.RECOVERABLE, RecoverabilityClass.FAR)).astype(np.int64)
 
 
-def retrieves_class(cls: RecoverabilityClass, cfg: RetrievalConfig = RetrievalConfig()) -> bool:
-    """Whether a state of deviation class ``cls`` is given a target (``cfg.classes``; METHOD.md: every class)."""
-    return RecoverabilityClass(cls).name.lower() in cfg.classes
-
-
 # ----------------------------------------------------------------------------- 2. preselection
 
 
@@ -407,6 +402,19 @@ def scene_deviation(scene: SceneState) -> Deviation:
     return state_deviation(scene.ego_state, scene.expert_future[0], scene.expert_speed_mps[0], scene.route)
 
 
+def classify_scene(scene: SceneState, cfg: RetrievalConfig = RetrievalConfig()
+                   ) -> tuple[Deviation, RecoverabilityClass, Unrecoverable | None]:
+    """METHOD.md §5 step 1 at one mined state: its deviation and class, and the `Unrecoverable`
+    (CLASS_NOT_RETRIEVED) of a class left out of ``cfg.classes`` (None: the class is retrieved;
+    METHOD.md retrieves every class)."""
+    dev = scene_deviation(scene)
+    cls = RecoverabilityClass(int(deviation_class(dev, cfg)))
+    if cls.name.lower() in cfg.classes:
+        return dev, cls, None
+    return dev, cls, Unrecoverable(CLASS_NOT_RETRIEVED, f"{cls.name.lower()} state: not in classes {cfg.classes}",
+                                   cls, dev, 0)
+
+
 def retrieve_target(scene: SceneState, library: anchors_lib.AnchorLibrary,
                     cfg: RetrievalConfig = RetrievalConfig(), timings: dict[str, float] | None = None) -> Outcome:
     """METHOD.md §5 at one mined state: a `RetrievedTarget`, or `Unrecoverable` with its reason
@@ -416,11 +424,9 @@ def retrieve_target(scene: SceneState, library: anchors_lib.AnchorLibrary,
         return road_target(scene, library, cfg)
     clock = _Clock(timings)
     # 1. deviation from the log at the same time
-    dev = scene_deviation(scene)
-    cls = RecoverabilityClass(int(deviation_class(dev, cfg)))
-    if not retrieves_class(cls, cfg):
-        return Unrecoverable(CLASS_NOT_RETRIEVED, f"{cls.name.lower()} state: not in classes {cfg.classes}", cls,
-                             dev, 0)
+    dev, cls, left_out = classify_scene(scene, cfg)
+    if left_out is not None:
+        return left_out
     # 2. preselection
     anchors_map = anchors_lib.to_map_frame(library.poses, scene.ego_state[:3])  # (K, 20, 3)
     ids = preselect_anchors(anchors_map, scene.route, scene.road_map, library.stop_index, cfg)
@@ -455,11 +461,9 @@ def road_target(scene: SceneState, library: anchors_lib.AnchorLibrary, cfg: Retr
     state (its motion relative to the logged ego now, placed at the rollout ego), and the
     ``road_num_nearest`` anchors nearest it by mean position distance, y = exp(-d / T); no
     preselection and no Q filter. Without a logged future the frame is unrecoverable."""
-    dev = scene_deviation(scene)
-    cls = RecoverabilityClass(int(deviation_class(dev, cfg)))
-    if not retrieves_class(cls, cfg):
-        return Unrecoverable(CLASS_NOT_RETRIEVED, f"{cls.name.lower()} state: not in classes {cfg.classes}", cls,
-                             dev, 0)
+    dev, cls, left_out = classify_scene(scene, cfg)
+    if left_out is not None:
+        return left_out
     expert_poses, expert_valid = scene.expert_at_anchor_times()
     if not (scene.expert_valid[0] and expert_valid.any()):
         return Unrecoverable(NO_EXPERT_FUTURE, "no logged expert future at this step", cls, dev, 0)
