@@ -95,10 +95,12 @@ def reads_of(names: Iterable[str]) -> set[str]:
 
 # --- the views over the Parquet tables ------------------------------------------------------
 
+
 def table_globs(root: pathlib.Path, table: str) -> list[str]:
     """The globs of a table's Parquet files under a store root: every run, round and stage."""
     base = glob.escape(str(root))
     return [f"{base}/*/round=*/*/{table}.parquet", f"{base}/*/round=*/*/{table}-*.parquet"]
+
 
 def registered_sizes(cur: duckdb.DuckDBPyConnection) -> dict[str, int]:
     """Store-relative path -> registered size of every current Parquet registration."""
@@ -107,6 +109,7 @@ def registered_sizes(cur: duckdb.DuckDBPyConnection) -> dict[str, int]:
                                 "WHERE format = 'parquet' GROUP BY path").fetchall())
     except duckdb.Error:  # a snapshot of a catalog that has no artifacts table yet
         return {}
+
 
 def damage(root: pathlib.Path, rel: str, registered_bytes: int | None = None) -> str | None:
     """Why the Parquet file ``rel`` cannot be read (one line), or None when it looks whole.
@@ -133,6 +136,7 @@ def damage(root: pathlib.Path, rel: str, registered_bytes: int | None = None) ->
     if head != b"PAR1" or tail[4:] != b"PAR1" or footer + 12 > size:
         return f"{rel}: not a whole Parquet file (no footer: truncated or overwritten)"
     return None
+
 
 def view_sql(root: pathlib.Path, table: str, sizes: dict[str, int] | None = None,
              skipped: list[str] | None = None) -> str | None:
@@ -171,6 +175,7 @@ def view_sql(root: pathlib.Path, table: str, sizes: dict[str, int] | None = None
         f"FROM read_parquet([{', '.join(file_lib.sql_str(g) for g in sources)}], hive_partitioning = true, "
         f"union_by_name = true, filename = true)"
     )
+
 
 def create_views(cur: duckdb.DuckDBPyConnection, root: pathlib.Path, tables: Sequence[str],
                  sizes: dict[str, int] | None = None) -> list[str]:

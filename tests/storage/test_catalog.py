@@ -398,11 +398,15 @@ def _zero(t: pa.DataType):
 
 
 def _rollout_rows(scenario_id: str, anchors: list, accel_mps2: list, probability: float) -> list[dict]:
+    from r2lpl.sim.controller import StateIndex  # the view's column of ego_state follows it
+
     rows = []
     for step, (a, acc) in enumerate(zip(anchors, accel_mps2)):
         row = {f.name: None if f.nullable else _zero(f.type) for f in schemas.SCHEMAS["rollout_steps"]}
+        state = [0.0] * len(StateIndex)
+        state[StateIndex.VELOCITY], state[StateIndex.ACCELERATION] = 5.0, acc
         row.update(scenario_id=scenario_id, scenario_type="merge", step=step, time_s=0.1 * step,
-                   ego_state=[0.0, 0.0, 0.0, 5.0, acc, 0.0, 0.0], anchor_index=a,
+                   ego_state=state, anchor_index=a,
                    anchor_probability=None if a is None else probability)
         rows.append(row)
     return rows
