@@ -34,16 +34,15 @@ def candidate_scores(row: dict, scenario: types.Scenario, road_map: maps_lib.Roa
     """METHOD.md §5 steps 2-5 again at a ``targets`` row's state: (preselected ids (C,), Q (C,),
     y (C,), the scene) — the numbers the stored top-256 target was cut from (mode r2)."""
     state = np.asarray(row["ego_state"], np.float64)
-    scene = retrieve_rollout.restore_scene(scenario, int(row["step"]), state, road_map=road_map)
+    own = row.get("policy_anchor_index")
+    scene = retrieve_rollout.restore_scene(scenario, int(row["step"]), state, road_map=road_map,
+                                           policy_anchor=-1 if own is None else int(own))
     _, cls, _ = retrieve_lib.classify_scene(scene, cfg)  # step 1 (a kept row's class was retrieved)
     anchors_map = anchors_lib.to_map_frame(library.poses, state[:3])
     ids = retrieve_lib.preselect_anchors(anchors_map, scene.route, scene.road_map, library.stop_index, cfg)
     cand = anchors_map[ids]
     q = retrieve_lib.rule_scores(scene, cand, cfg).q
-    c_ref = retrieve_lib.reference_consistency(cand, scene.route, cfg)
-    poses, valid = scene.expert_at_anchor_times()
-    c_e, _ = retrieve_lib.expert_consistency(cand, state, poses, valid, scene.expert_future[0], scene.route, cfg)
-    y, _ = retrieve_lib.target_scores(q, c_ref, c_e, cls, cfg)
+    y, _ = retrieve_lib.candidate_target_scores(scene, library, ids, cand, q, cls, cfg)
     return ids, q, y, scene
 
 

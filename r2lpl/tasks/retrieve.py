@@ -9,7 +9,9 @@ that step), `retrieve_target` reads as METHOD.md §5's steps:
                  valid = Q > 0, none valid -> `Unrecoverable` (counted by the caller);
 4. signals     — `normalised_rule_score` (q-bar), `reference_consistency` (c^ref),
                  `expert_consistency` (c^E);
-5. scores      — `target_scores`: class weights and the near-log gate;
+5. scores      — `target_scores`: class weights and the near-log gate; with
+                 ``plan_weight`` > 0 (ours), `with_plan_consistency` mixes in c^P, the
+                 closeness to the anchor the policy itself chose at the state;
 6. target      — the top 256 positive anchors as a `RetrievedTarget`; a frame whose best score
                  y* <= min_best_score (code: 0.15) is `Unrecoverable` with LOW_BEST_SCORE.
 
@@ -119,6 +121,13 @@ class RetrievalConfig:
         "(q-bar, c^ref, c^E) of a far state")] = (0.80, 0.20, 0.00)
     near_gate_margin: Annotated[float, configs.field("near-log gate: c^E within this of the best ...")] = 0.05
     near_gate_min: Annotated[float, configs.field("... and at least this stay positive")] = 0.75
+    # 5b. plan consistency (ours; README "rules of the rounds"): among near-equal corrections the
+    # one closest to what the policy was doing, so consecutive targets do not jump between plans
+    plan_weight: Annotated[float, configs.field(
+        "(ours) w_P: y <- (1 - w_P) y + w_P c^P on the positives, c^P = exp(-d / plan_distance_scale_m), "
+        "d the mean distance [m] from the anchor pi chose at the state; 0: METHOD.md", ge=0.0, le=1.0)] = 0.0
+    plan_distance_scale_m: Annotated[float, configs.field(
+        "[m] (ours) c^P: e^-1 at this mean distance from the policy's own anchor", gt=0.0)] = 1.0
     # 6. stored target
     top_k: Annotated[int, configs.field("positive anchors stored per target", ge=1)] = 256
     min_best_score: Annotated[Optional[float], configs.field(
@@ -157,6 +166,7 @@ class SceneState:
     dt: float  # [s]
     light_lanes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))  # (K,) lane indices
     light_states: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 41), np.int8))  # (K, 41) from now
+    policy_anchor: int = -1  # the library anchor the rollout's policy executed at this state; -1: none
 
     def expert_at_anchor_times(self) -> tuple[np.ndarray, np.ndarray]:
         """The logged ego's rear-axle poses (20, 3) and validity (20,) at ANCHOR_TIMES_S."""
@@ -379,6 +389,43 @@ def target_scores(q: np.ndarray, c_ref: np.ndarray, c_e: np.ndarray, cls: Recove
     return y, relaxed
 
 
+def plan_consistency(anchor_poses_ego: np.ndarray, policy_pose_ego: np.ndarray,
+                     cfg: RetrievalConfig = RetrievalConfig()) -> np.ndarray:
+    """(C,) c^P = exp(-d / plan_distance_scale_m) (ours), d [m] the mean position distance over
+    the 20 poses between each candidate (C, 20, 3) and the policy's own anchor (20, 3), both in
+    the ego frame of the state: 1 for the policy's choice, e^-1 one scale away."""
+    d = targets_lib.anchor_distances(np.asarray(policy_pose_ego), np.asarray(anchor_poses_ego))
+    return np.exp(-d / cfg.plan_distance_scale_m)
+
+
+def with_plan_consistency(y: np.ndarray, c_p: np.ndarray, cfg: RetrievalConfig = RetrievalConfig()
+                          ) -> np.ndarray:
+    """(C,) y' = (1 - w_P) y + w_P c^P on the positives (y > 0), 0 elsewhere (ours): of
+    corrections within a few hundredths of each other the one nearest the policy's own plan
+    becomes the teacher, while a clearly better one (Q, the log) still wins; w_P = 0 gives y."""
+    if cfg.plan_weight == 0.0:
+        return y
+    return np.where(y > 0, (1.0 - cfg.plan_weight) * y + cfg.plan_weight * c_p, 0.0)
+
+
+def candidate_target_scores(scene: SceneState, library: anchors_lib.AnchorLibrary, ids: np.ndarray,
+                            anchors_map_frame: np.ndarray, q: np.ndarray, cls: RecoverabilityClass,
+                            cfg: RetrievalConfig = RetrievalConfig()) -> tuple[np.ndarray, bool]:
+    """METHOD.md §5 steps 4-5 for the preselected ``ids`` (C,) with their map-frame poses
+    (C, 20, 3) and Q (C,): the signals, then y (C,) and whether the near-log gate was relaxed
+    (`target_scores`), with the policy's own anchor mixed in where ``plan_weight`` > 0
+    (`with_plan_consistency`; a state with no recorded policy anchor keeps y)."""
+    c_ref = reference_consistency(anchors_map_frame, scene.route, cfg)
+    expert_poses, expert_valid = scene.expert_at_anchor_times()
+    c_e, _ = expert_consistency(anchors_map_frame, scene.ego_state, expert_poses, expert_valid,
+                                scene.expert_future[0], scene.route, cfg)
+    y, relaxed = target_scores(q, c_ref, c_e, cls, cfg)
+    if cfg.plan_weight > 0.0 and scene.policy_anchor >= 0:
+        c_p = plan_consistency(library.poses[ids], library.poses[scene.policy_anchor], cfg)
+        y = with_plan_consistency(y, c_p, cfg)
+    return y, relaxed
+
+
 def keeps_frame(best_score: float, cfg: RetrievalConfig = RetrievalConfig()) -> bool:
     """METHOD.md §5.6 (code): a frame stays only if its best score y* > min_best_score (None: always)."""
     return cfg.min_best_score is None or best_score > cfg.min_best_score
@@ -439,13 +486,8 @@ def retrieve_target(scene: SceneState, library: anchors_lib.AnchorLibrary,
     if not valid.any():
         return Unrecoverable(NO_VALID_ANCHOR, f"no anchor with Q > 0 among {len(ids)} preselected", cls, dev,
                              len(ids))
-    # 4. signals
-    c_ref = reference_consistency(cand, scene.route, cfg)
-    expert_poses, expert_valid = scene.expert_at_anchor_times()
-    c_e, _ = expert_consistency(cand, scene.ego_state, expert_poses, expert_valid, scene.expert_future[0],
-                                scene.route, cfg)
-    # 5. scores; 6. the stored target
-    y, relaxed = target_scores(q, c_ref, c_e, cls, cfg)
+    # 4. signals; 5. scores; 6. the stored target
+    y, relaxed = candidate_target_scores(scene, library, ids, cand, q, cls, cfg)
     top_ids, top_y = top_positive(ids, y, cfg.top_k)
     clock.lap("signals")
     if not keeps_frame(float(top_y[0]), cfg):

@@ -40,12 +40,13 @@ from r2lpl.tasks import retrieve as retrieve_lib
 
 def restore_scene(source: runner_lib.SimBatch | types.Scenario, step: int, ego_state: np.ndarray,
                   ego_history: types.Trajectory | None = None, row: int = 0,
-                  road_map: maps_lib.RoadMap | None = None, route: maps_lib.ReferencePath | None = None
-                  ) -> retrieve_lib.SceneState:
+                  road_map: maps_lib.RoadMap | None = None, route: maps_lib.ReferencePath | None = None,
+                  policy_anchor: int = -1) -> retrieve_lib.SceneState:
     """The logged scene at ``step`` around the rollout's ego (METHOD.md §5: "restore the scene at
     the rollout's ego state and history"): objects' logged futures (NR), map, route and the
     logged expert future. ``source`` is a SimBatch (``row``, aligned ``step``) or a Scenario
-    (its own ``step``; give ``road_map``, the route defaults to the scenario's)."""
+    (its own ``step``; give ``road_map``, the route defaults to the scenario's).
+    ``policy_anchor``: the anchor the rollout's policy executed there (-1: none recorded)."""
     if isinstance(source, runner_lib.SimBatch):
         log = source.log.map(lambda a: a[row])  # (N, T)
         categories = np.asarray(source.categories[row])
@@ -73,7 +74,7 @@ def restore_scene(source: runner_lib.SimBatch | types.Scenario, step: int, ego_s
     expert = np.stack([x, y, ego.heading], -1)
     return retrieve_lib.SceneState(scenario_id, int(step), np.asarray(ego_state, dtype=np.float64), ego_history, agents,
                       categories[1:], road_map, route, expert, np.hypot(ego.vx, ego.vy), ego.valid.copy(), dt,
-                      light_lanes, states_now)
+                      light_lanes, states_now, int(policy_anchor))
 
 
 def log_window(tr: types.Trajectory, start: int, length: int) -> types.Trajectory:
@@ -225,11 +226,11 @@ def retrieve_frames(scenarios: Sequence[types.Scenario], road_maps: dict, steps:
             items = by_t[t]
             kept, kept_rows = [], []
             for b, f in items:
-                scene = restore_scene(batch, t, ctx.ego_states[b, t],
-                                                   ego_history_at(ctx.ego_track, b, t), row=b)
+                scene = restore_scene(batch, t, ctx.ego_states[b, t], ego_history_at(ctx.ego_track, b, t),
+                                      row=b, policy_anchor=int(ctx.policy_anchor[b, t]))
                 out = retrieve_lib.retrieve_target(scene, library, cfg)
                 outcomes.append(out)
-                rows.append(_target_row(f, scene, out, int(ctx.policy_anchor[b, t]), cfg, sample_prefix))
+                rows.append(_target_row(f, scene, out, scene.policy_anchor, cfg, sample_prefix))
                 if isinstance(out, retrieve_lib.RetrievedTarget):
                     kept.append((scene, out, f))
                     kept_rows.append(b)
