@@ -7,6 +7,8 @@ Sections, after the paper's figures and tables:
 4. round diagnostics — the catalog view ``round_diagnostics``: teacher concentration, entropy of
    q^Y and of the DER targets, top-1 before/after training on expert states, trained and
    held-out retrieved frames, frames per class and discard reason (what shows a collapse coming);
+   and the view ``pick_consistency``: how often and how far the executed pick jumps between steps
+   of each round's rollout, and how sure it is (what shows a comfort loss coming);
 5. backward transfer — the policy on the scenarios earlier rounds mined (forgetting);
 6. variants — runs sharing the run's prefix, or those given (Table IV);
 7. worst scenarios — the last policy's lowest-scoring scenarios, drawn (Fig. 5/6) when
@@ -138,6 +140,14 @@ def round_diagnostics_rows(cat, run: str) -> list[dict]:
                 "expert_pick_distance_m_before, expert_pick_distance_m_after, kept_near, kept_recoverable, kept_far, "
                 "discarded_no_valid_anchor, discarded_low_best_score, discarded_class_not_retrieved, held_out_scenarios "
                 "FROM round_diagnostics WHERE run = $run ORDER BY round", run=run)
+
+
+def pick_consistency_rows(cat, run: str) -> list[dict]:
+    """The run's rows of the ``pick_consistency`` view (one per round's rollout, which drives
+    pi_{r-1}), the switch share and the pick probability in percent."""
+    return rows(cat, "SELECT round, policy_round, step_pairs, 100 * pick_switch_share AS pick_switch_share, "
+                     "100 * mean_pick_probability AS mean_pick_probability, mean_abs_jerk_mps3, p95_abs_jerk_mps3 "
+                     "FROM pick_consistency WHERE run = $run ORDER BY round", run=run)
 
 
 def backward_transfer_rows(cat, run: str) -> list[dict]:
@@ -435,6 +445,7 @@ def build_report(store: str | pathlib.Path, run: str, compare: Sequence[str] | N
         evolution=(png_data_uri(data_evolution_figure(retrieved, mem_reason, mem_source))
                    if retrieved or mem_reason else None),
         diagnostics_rows=round_diagnostics_rows(cat, run),
+        consistency_rows=pick_consistency_rows(cat, run),
         backward_rows=backward_transfer_rows(cat, run),
         runs=", ".join(runs), expert_nr=expert_of.get((info.rounds_set, "NR")), variant_rows=vrows,
         variant_columns=[("run", "run"), ("variant", "variant")]

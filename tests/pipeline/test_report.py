@@ -79,6 +79,12 @@ def fake_run(root, run: str, variant: str, gain: float, rounds: int = 3) -> None
         write(st, cat, run, r, "retrieve", "targets",
               fake_table("targets", n, primary_reason=[REASONS[i % 3] for i in range(n)],
                          discarded=[i == 0 for i in range(n)], state_class="near"), shard="000")
+        # the rollout: one scenario, 4 planned steps, the pick switching once, accel 0, 0.5, 0.5, 0.5 m/s^2
+        state = lambda a: [0.0, 0.0, 0.0, 5.0, a, 0.0, 0.0]  # noqa: E731
+        write(st, cat, run, r, "rollout", "rollout_steps",
+              fake_table("rollout_steps", 4, scenario_id="s0", step=[0, 1, 2, 3], time_s=[0.0, 0.1, 0.2, 0.3],
+                         anchor_index=[7, 7, 9, 9], anchor_probability=0.25,
+                         ego_state=[state(0.0), state(0.5), state(0.5), state(0.5)]), shard="000")
         write(st, cat, run, r, "train", "train_diagnostics",
               fake_table("train_diagnostics", 1, expert_top1_before=0.4 - 0.1 * r, expert_top1_after=0.375 - 0.1 * r))
         m = 5 * r
@@ -118,6 +124,9 @@ def test_report_is_one_self_contained_page_of_catalog_numbers(fake_store, tmp_pa
     assert "Pictures missing" in page or "<figure>" in page
     # round diagnostics (the round_diagnostics view): round 1's expert-state top-1 in percent, before/after
     assert "4. Round diagnostics" in page and "<td>30.00</td><td>27.50</td>" in page
+    # pick consistency (the pick_consistency view): per round, 3 step pairs, 1 switch (33.33 %),
+    # pick p 25 %, |jerk| 5, 0, 0 m/s^3 (mean 1.67)
+    assert "<td>3</td><td>33.33</td><td>25.00</td><td>1.67</td>" in page
 
 
 HOSTILE_RUN = "<script>alert('run')</script>"

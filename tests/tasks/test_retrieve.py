@@ -182,6 +182,56 @@ def test_target_scores_use_the_class_weights_and_the_near_log_gate() -> None:
     np.testing.assert_allclose(y[2], 0.8 + 0.2 * 0.5)
 
 
+def test_plan_consistency_is_one_at_the_policys_own_anchor_and_falls_with_distance() -> None:
+    own = profile(10.0, 0.0)
+    poses = np.stack([own, own + np.array([0.0, 1.0, 0.0]), own + np.array([0.0, 2.0, 0.0])])  # 0, 1, 2 m aside
+    c_p = retrieve.plan_consistency(poses, own, retrieve.RetrievalConfig(plan_distance_scale_m=1.0))
+    np.testing.assert_allclose(c_p, np.exp([0.0, -1.0, -2.0]))
+    c_p2 = retrieve.plan_consistency(poses, own, retrieve.RetrievalConfig(plan_distance_scale_m=2.0))
+    np.testing.assert_allclose(c_p2, np.exp([0.0, -0.5, -1.0]))
+
+
+def test_plan_weight_mixes_c_p_into_the_positives_only_and_zero_keeps_y() -> None:
+    y = np.array([0.0, 0.80, 0.78, 0.50])
+    c_p = np.array([1.0, 0.1, 0.9, 1.0])
+    assert retrieve.with_plan_consistency(y, c_p, retrieve.RetrievalConfig()) is y  # w_P = 0: METHOD.md
+    mixed = retrieve.with_plan_consistency(y, c_p, retrieve.RetrievalConfig(plan_weight=0.1))
+    np.testing.assert_allclose(mixed, [0.0, 0.9 * 0.80 + 0.01, 0.9 * 0.78 + 0.09, 0.9 * 0.50 + 0.1])
+    # of the two near-equal corrections, the one nearer the policy's own plan is now the teacher;
+    # the clearly worse one (0.50) stays behind; a zero (no valid anchor) stays zero
+    assert int(np.argmax(mixed)) == 2 and mixed[3] < mixed[1] and mixed[0] == 0.0
+
+
+def test_a_retrieved_teacher_moves_towards_the_policys_own_anchor_with_plan_weight(road) -> None:
+    scen = scenes.straight_scenario("log", speed_mps=10.0)
+    state = log_state(scen, 40) + np.array([0.0, 2.0, 0, 0, 0, 0, 0])  # 2 m beside the log: recoverable
+    lib = fan_library()
+    own = KEEP_SPEED  # the policy kept its speed in its lane
+    scene = retrieve_rollout.restore_scene(scen, 40, state, road_map=road, policy_anchor=own)
+    assert scene.policy_anchor == own
+    no_plan = retrieve_rollout.restore_scene(scen, 40, state, road_map=road)
+    assert no_plan.policy_anchor == -1
+    method = retrieve.retrieve_target(scene, lib, retrieve.RetrievalConfig())
+    plan = retrieve.retrieve_target(scene, lib, retrieve.RetrievalConfig(plan_weight=0.1))
+    without_own = retrieve.retrieve_target(no_plan, lib, retrieve.RetrievalConfig(plan_weight=0.1))
+    assert isinstance(method, retrieve.RetrievedTarget) and isinstance(plan, retrieve.RetrievedTarget)
+    assert method.recoverability == C.RECOVERABLE
+    # no recorded policy anchor: the METHOD.md target, bit for bit
+    assert without_own.anchor_ids.tolist() == method.anchor_ids.tolist()
+    assert without_own.scores.tobytes() == method.scores.tobytes()
+    # the same positives, their scores mixed with c^P, and a teacher no farther from the own plan
+    assert sorted(plan.anchor_ids.tolist()) == sorted(method.anchor_ids.tolist())
+    by_id = dict(zip(method.anchor_ids.tolist(), method.scores.tolist()))
+    c_p = retrieve.plan_consistency(lib.poses[plan.anchor_ids], lib.poses[own], retrieve.RetrievalConfig())
+    np.testing.assert_allclose(plan.scores, 0.9 * np.array([by_id[i] for i in plan.anchor_ids.tolist()]) + 0.1 * c_p,
+                               rtol=1e-6)
+    # Q prefers speeding up by 1 m/s^2 (the next anchor, ~2.8 m ahead at 4 s); the own plan is a
+    # close second, and with w_P = 0.1 it becomes the teacher
+    assert method.teacher == 1 + 3 * 6 + 1 and method.anchor_ids[1] == own
+    assert method.scores[1] > method.scores[0] - 0.1
+    assert plan.teacher == own
+
+
 # ----------------------------------------------------------------------------- whole retrieval
 
 
