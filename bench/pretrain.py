@@ -2,7 +2,8 @@
 
     python bench/pretrain.py --train sets/synth-train --eval sets/synth-random --eval sets/synth-hard \
         --out /tmp/pre/row2 [--no-ego-history] [--ego-state-dropout 0.75] [--perturb 0.5] \
-        [--hidden 32] [--encoder-depth 2] [--epochs 20] [--workers 2]
+        [--hidden 32] [--encoder-depth 2] [--epochs 20] [--workers 2] \
+        [--target-strategy gaussian --teacher-target soft]
 
 Figures: expert samples/s, training samples/s, pretraining minutes (library, samples, training
 apart), open-loop top-1 on held-out training scenarios against a kinematics-only baseline (the
@@ -63,6 +64,9 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--lr", type=float, default=None)
     ap.add_argument("--max-steps", type=int, default=None)
+    ap.add_argument("--target-strategy", choices=targets_lib.STRATEGIES, default=targets_lib.PRETRAIN_STRATEGY)
+    ap.add_argument("--teacher-target", choices=("argmax", "soft"), default=None,
+                    help="L_AS's first term (model.train.TrainConfig.teacher_target)")
     ap.add_argument("--stride", type=int, default=5)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
@@ -81,8 +85,8 @@ def main() -> None:
                                       "heading_rad": args.perturb_heading}.items() if v is not None}
     perturb_cfg = dataclasses.replace(perturb_cfg, **perturb_over)
     train_cfg = train_lib.preset_train_config(args.preset, epochs=args.epochs, lr=args.lr, max_steps=args.max_steps,
-                                              seed=args.seed)
-    target_cfg = targets_lib.TargetConfig(strategy=targets_lib.PRETRAIN_STRATEGY)
+                                              seed=args.seed, teacher_target=args.teacher_target)
+    target_cfg = targets_lib.TargetConfig(strategy=args.target_strategy)
 
     t0 = time.perf_counter()
     train_set, val_set = train_lib.split_holdout(format_lib.read_scenario_set(args.train)[0])
@@ -112,6 +116,7 @@ def main() -> None:
     t_train = time.perf_counter() - t0
     figures = {
         "recipe": {"planner": {k: v for k, v in dataclasses.asdict(planner_cfg).items() if k != "features"},
+                   "targets": dataclasses.asdict(target_cfg),
                    "perturb": dataclasses.asdict(perturb_cfg), "train": dataclasses.asdict(train_cfg),
                    "stride": args.stride, "train_set": str(args.train)},
         "parameters": planner_lib.AnchorPlanner(planner_cfg, torch.from_numpy(library.poses)).num_params(),

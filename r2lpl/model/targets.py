@@ -7,7 +7,8 @@ against the logged objects at the same times. Retrieval (METHOD.md §5) reuses i
 
 `expert_targets` builds the sparse pretraining targets of METHOD.md §3 for a batch of expert
 states: the anchors nearest the expert's 4 s future, y = Q (strategy "scorer") or a distance
-kernel (strategy "distance"); a standing-still expert's teacher is the stop anchor.
+kernel (strategy "distance": exp(-d / T); "gaussian": exp(-d^2 / sigma), GTRS / Hydra-MDP's
+imitation target over the vocabulary, ours); a standing-still expert's teacher is the stop anchor.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from r2lpl.sim import maps as maps_lib
 from r2lpl.sim import scorer as scorer_lib
 from r2lpl.sim import types
 
-Strategy = Literal["scorer", "distance"]
+Strategy = Literal["scorer", "distance", "gaussian"]
 STRATEGIES = typing.get_args(Strategy)
 STAND_STILL_SCORE = 1.0  # y of the stop anchor when the expert stands still (its only positive)
 # The strategy our pretraining uses by default (METHOD.md's code uses "scorer"). Measured with a
@@ -47,6 +48,9 @@ class TargetConfig:
     stand_still_distance_m: float = 1.0  # the expert moving less than this ...
     stand_still_horizon_s: float = 2.0  # ... within this time stands still: teacher = stop anchor
     distance_temperature_m: float = 1.0  # "distance": y = exp(-d / T), d the mean position error [m]
+    # "gaussian" (ours, GTRS / Hydra-MDP's soft imitation target): y = exp(-d^2 / sigma): 0.93 at the
+    # nearest anchor's median 0.19 m, 0.52 at its 90th percentile 0.57 m, 0.14 at 1 m
+    gaussian_sigma_m2: float = 0.5
     controller: str = "lqr"  # how anchors are driven before scoring: "lqr" (code) | "none" (as-is)
     scorer: scorer_lib.ScorerConfig = scorer_lib.ScorerConfig()
 
@@ -56,8 +60,9 @@ class TargetConfig:
         if self.num_nearest < 1 or self.num_candidates < 1:
             raise ValueError(f"num_nearest ({self.num_nearest}) and num_candidates "
                              f"({self.num_candidates}) must be at least 1")
-        if self.distance_temperature_m <= 0:
-            raise ValueError(f"distance_temperature_m must be > 0, got {self.distance_temperature_m}")
+        if self.distance_temperature_m <= 0 or self.gaussian_sigma_m2 <= 0:
+            raise ValueError(f"distance_temperature_m ({self.distance_temperature_m}) and gaussian_sigma_m2 "
+                             f"({self.gaussian_sigma_m2}) must be > 0")
 
 
 # --------------------------------------------------------------------------- Q of anchors
@@ -155,6 +160,16 @@ def stands_still(expert_future_ego_frame: np.ndarray, cfg: TargetConfig) -> np.n
 
 # --------------------------------------------------------------------------- expert targets
 
+def distance_kernel(distance_m: np.ndarray, cfg: TargetConfig) -> np.ndarray:
+    """y of an anchor at mean position distance d [m] from the expert future: exp(-d / T)
+    ("distance") or exp(-d^2 / sigma) ("gaussian"; GTRS / Hydra-MDP's soft target before its
+    softmax normalisation, which the soft loss applies: t = y / sum y over the positives)."""
+    d = np.asarray(distance_m, dtype=np.float64)
+    if cfg.strategy == "gaussian":
+        return np.exp(-d**2 / cfg.gaussian_sigma_m2)
+    return np.exp(-d / cfg.distance_temperature_m)
+
+
 def expert_targets(ego_states: np.ndarray, expert_futures_ego_frame: np.ndarray,
                    agents_futures: types.Trajectory, categories: np.ndarray,
                    road_maps: Sequence[maps_lib.RoadMap], routes: Sequence[maps_lib.ReferencePath],
@@ -167,8 +182,8 @@ def expert_targets(ego_states: np.ndarray, expert_futures_ego_frame: np.ndarray,
     objects from now; categories (S, N); one RoadMap and route per state.
 
     Returns ids (S, T) int64 and scores (S, T) float32, -1 / 0 padded, T = min(num_nearest, K):
-    the num_nearest anchors nearest the expert future with y = Q ("scorer") or
-    y = exp(-d / T_d) ("distance"). An expert standing still (< 1 m in 2 s) gets the stop anchor
+    the num_nearest anchors nearest the expert future with y = Q ("scorer"),
+    y = exp(-d / T_d) ("distance") or y = exp(-d^2 / sigma) ("gaussian"). An expert standing still (< 1 m in 2 s) gets the stop anchor
     as its only positive (y = 1), so the teacher argmax y is the stop anchor. A state whose
     anchors all score Q = 0 keeps them as zeros: it has no positive and carries no loss.
     """
@@ -184,9 +199,9 @@ def expert_targets(ego_states: np.ndarray, expert_futures_ego_frame: np.ndarray,
     still = stands_still(fut, cfg)
     moving = np.flatnonzero(~still)
     ids[moving] = near[moving]
-    if cfg.strategy == "distance":
-        d = np.take_along_axis(dist, near, 1)
-        scores[moving] = np.exp(-d[moving] / cfg.distance_temperature_m)
+    if cfg.strategy in ("distance", "gaussian"):
+        d = np.take_along_axis(dist, near, 1)[moving]
+        scores[moving] = distance_kernel(d, cfg)
     elif len(moving):
         ego_states = np.asarray(ego_states, dtype=np.float64)
         poses = library.poses[near[moving]]  # (S', T, 20, 3) ego frame

@@ -49,6 +49,10 @@ class TrainConfig:
     num_negatives: int = 128  # ... of which at least this many (<= C/2) are random anchors (ours, losses.candidate_subset)
     eps: float = 1.0  # softmax temperature of q^θ
     lambda_kl: float = 0.1  # paper
+    # L_AS's first term (model.losses.anchor_score_loss): "argmax" -log q^θ_{i*} (METHOD.md §3) or
+    # "soft" (ours) the cross-entropy to t = (1 - ls) y / sum y + ls / |P| over the positives
+    teacher_target: str = "argmax"
+    label_smoothing: float = 0.0
     seed: int = 0
     max_steps: int | None = None  # stop after this many optimiser steps (demos, tests)
     time_budget_s: float | None = None  # stop once training has run this long [s]
@@ -67,6 +71,11 @@ class TrainConfig:
                      "eval_every_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train config: {name} must be at least 1, got {getattr(self, name)}")
+        if self.teacher_target not in losses.TEACHER_TARGETS:
+            raise ValueError(f"train config: teacher_target {self.teacher_target!r}: choose one of "
+                             f"{losses.TEACHER_TARGETS}")
+        if not 0.0 <= self.label_smoothing < 1.0:
+            raise ValueError(f"train config: label_smoothing must be in [0, 1), got {self.label_smoothing}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"train config: max_steps must be at least 1, got {self.max_steps}")
 
@@ -157,7 +166,8 @@ def _batch_loss(model: torch.nn.Module, feats, sample_ids: torch.Tensor, target_
     y = losses.dense_candidate_targets(cand, ids, scores, num_anchors)  # (B, C)
     logits = model(feats.take(sample_ids), cand)  # (B, C)
     loss, teacher = losses.anchor_score_loss(logits, y, torch.ones_like(cand, dtype=torch.bool), cfg.eps,
-                                             cfg.lambda_kl)
+                                             cfg.lambda_kl, teacher_target=cfg.teacher_target,
+                                             label_smoothing=cfg.label_smoothing)
     return loss, teacher >= 0
 
 

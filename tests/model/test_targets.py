@@ -126,8 +126,24 @@ def test_distance_strategy_scores_fall_with_distance(scene, library) -> None:
     assert ids[0, 0] == 1 and np.all(np.diff(y[0]) <= 0)
 
 
+def test_gaussian_strategy_is_the_soft_imitation_kernel_of_the_squared_distance(scene, library) -> None:
+    cfg = targets.TargetConfig(num_nearest=5, strategy="gaussian", gaussian_sigma_m2=0.5)
+    expert = straight_anchor(9.0)
+    ids, y = _targets(scene, library, expert[None], cfg)
+    d = targets.anchor_distances(expert, library.poses)[ids[0]]
+    np.testing.assert_allclose(y[0], np.exp(-d**2 / 0.5), rtol=1e-5, atol=1e-37)  # float32 underflows to 0
+    assert ids[0, 0] == 1 and np.all(np.diff(y[0]) <= 0)
+    # sharper than "distance" (exp(-d / 1 m)) beyond 0.5 m, flatter within it
+    far, near = np.array([2.0]), np.array([0.25])
+    dist_cfg = targets.TargetConfig(strategy="distance")
+    assert targets.distance_kernel(far, cfg) < targets.distance_kernel(far, dist_cfg)
+    assert targets.distance_kernel(near, cfg) > targets.distance_kernel(near, dist_cfg)
+
+
 def test_bad_configs_are_refused() -> None:
     with pytest.raises(ValueError, match="strategy"):
         targets.TargetConfig(strategy="nearest")
     with pytest.raises(ValueError, match="num_nearest"):
         targets.TargetConfig(num_nearest=0)
+    with pytest.raises(ValueError, match="gaussian_sigma_m2"):
+        targets.TargetConfig(gaussian_sigma_m2=0.0)

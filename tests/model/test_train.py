@@ -51,6 +51,32 @@ def test_a_tiny_planner_overfits_a_handful_of_samples_to_the_expert_anchor(setup
     assert res.history[0]["val_loss"] is None and res.history[-1]["val_loss"] == res.val_loss
 
 
+def test_the_soft_teacher_target_trains_to_the_kernel_over_the_positives_and_argmax_to_the_teacher(setup) -> None:
+    lib, cfg, s = setup
+    tc_soft = train.TrainConfig(teacher_target="soft", num_candidates=lib.size)
+    tc_argmax = train.TrainConfig(num_candidates=lib.size)
+    torch.manual_seed(0)
+    model = planner.AnchorPlanner(cfg, torch.from_numpy(lib.poses))
+    feats = s.features.to_torch()
+    ids, scores = torch.from_numpy(s.target_ids), torch.from_numpy(s.target_scores)
+    rows = torch.arange(s.size)
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    soft, _ = train._batch_loss(model, feats, rows, ids, scores, lib.size, tc_soft, gen())
+    hard, _ = train._batch_loss(model, feats, rows, ids, scores, lib.size, tc_argmax, gen())
+    # by hand: CE to y / sum y over the positives (soft) or to the teacher (argmax), + 0.1 KL to q^Y
+    with torch.no_grad():
+        log_q = torch.log_softmax(model(feats), dim=1)  # (B, K), every anchor a candidate
+    dense = torch.zeros(s.size, lib.size + 1).scatter_(1, torch.where(ids >= 0, ids, lib.size), scores)[:, :lib.size]
+    q_y = dense / dense.sum(1, keepdim=True)
+    kl = torch.where(dense > 0, q_y * (torch.log(q_y.clamp(min=1e-30)) - log_q), torch.zeros(())).sum(1)
+    ce_soft = -(q_y * log_q).sum(1)
+    ce_hard = -log_q.gather(1, torch.from_numpy(s.teacher)[:, None])[:, 0]
+    torch.testing.assert_close(soft.detach(), ce_soft + 0.1 * kl, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(hard.detach(), ce_hard + 0.1 * kl, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="teacher_target"):
+        train.TrainConfig(teacher_target="nearest")
+
+
 def _weights(path) -> dict[str, torch.Tensor]:
     return checkpoint.load_checkpoint(path)[0].state_dict()
 
