@@ -243,6 +243,30 @@ def render(
     console.print(f"wrote {out}")
 
 
+def stored_retrieve_config(path: pathlib.Path):
+    """The retrieve section a ``targets`` file (or folder) was made with: that of its run when it
+    lies in a store (``<store>/<run>/round=<r>/...`` beside ``catalog.duckdb``), so a drawing
+    recomputes the scores the run stored; the defaults elsewhere (e.g. `r2lpl r2 --out`)."""
+    import json
+
+    from r2lpl.pipeline import config as config_lib
+    from r2lpl.storage import catalog as catalog_lib
+    from r2lpl.storage import catalog_file
+    from r2lpl.tasks import retrieve as retrieve_lib
+
+    here = path.resolve()
+    for root in here.parents:
+        if (root / catalog_file.CATALOG_FILE).is_file():
+            run = here.relative_to(root).parts[0]
+            found = catalog_lib.Catalog(root).query("SELECT config FROM runs WHERE run = $run", params={"run": run})
+            if found.num_rows:
+                config = found.column("config")[0].as_py()
+                config = json.loads(config) if isinstance(config, str) else config
+                return config_lib.section_of("retrieve", config.get("retrieve"))
+            break
+    return retrieve_lib.RetrievalConfig()
+
+
 def _render_r2(out, scenarios, scenario_id, mined, row, anchors, rollout_strip) -> None:
     from r2lpl.model import anchors as anchors_lib
     from r2lpl.model import checkpoint as checkpoint_lib
@@ -267,7 +291,8 @@ def _render_r2(out, scenarios, scenario_id, mined, row, anchors, rollout_strip) 
         except (OSError, ValueError) as e:
             _fail(f"{src}: cannot read the anchors ({e}); give --anchors anchors.npz or a checkpoint .pt")
         scenario = scenario_set.by_id(rec["scenario_id"])
-        pictures.mined_state_figure(rec, scenario, road_maps[scenario.map_id], lib, out)
+        pictures.mined_state_figure(rec, scenario, road_maps[scenario.map_id], lib, out,
+                                    stored_retrieve_config(mined))
     else:
         steps = pictures.read_tables(rollout_strip, "rollout_steps")
         if scenario_id is None:  # the scenario with the most failure-window frames

@@ -61,3 +61,17 @@ def test_render_command_draws_mined_states_and_strips(checked) -> None:
     assert r.exit_code == 2 and "rows" in r.output
     assert anchors.load_library(out / "anchors.npz").id == lib.id
     assert retrieve.RetrievalConfig().top_k == 256
+
+
+def test_render_mined_recomputes_with_the_retrieve_config_of_the_run_that_stored_the_targets(checked, tmp_path) -> None:
+    from r2lpl.storage import catalog as catalog_lib
+
+    tmp, _, _, _, out = checked
+    assert cli.stored_retrieve_config(out / "targets.parquet") == retrieve.RetrievalConfig()  # not in a store
+    catalog_lib.Catalog(tmp_path).register_run("p", {"retrieve": {"plan_weight": 0.25, "classes": ["near"]}})
+    inside = tmp_path / "p" / "round=1" / "retrieve"
+    inside.mkdir(parents=True)
+    (inside / "targets-000.parquet").write_bytes((out / "targets.parquet").read_bytes())
+    cfg = cli.stored_retrieve_config(inside / "targets-000.parquet")
+    assert cfg.plan_weight == 0.25 and cfg.classes == ("near",) and cfg.top_k == 256
+    assert cli.stored_retrieve_config(inside) == cfg  # the folder, as --mined takes it
