@@ -117,7 +117,9 @@ def retrieve_mined(result: runner_lib.SimulationResult, rows: np.ndarray, steps:
                    library: anchors_lib.AnchorLibrary, cfg: retrieve_lib.RetrievalConfig = retrieve_lib.RetrievalConfig(),
                    timings: dict[str, float] | None = None) -> tuple[list[retrieve_lib.Outcome], RetrievalCounts]:
     """`retrieve_target` at mined (row, step) pairs of a simulated batch (e.g. `mine.MinedFrames`'
-    ``row`` / ``step``), one outcome per frame in order, and the counts."""
+    ``row`` / ``step``), one outcome per frame in order, and the counts. A SimulationResult does
+    not record the policy's anchors, so these scenes have none (``plan_weight`` has no effect;
+    the pipeline's `retrieve_frames` reads them from ``rollout_steps``)."""
     outcomes: list[retrieve_lib.Outcome] = []
     for row, step in zip(np.asarray(rows).tolist(), np.asarray(steps).tolist()):
         scene = restore_scene(result.batch, step, result.ego_states[row, step],
