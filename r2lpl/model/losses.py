@@ -94,8 +94,11 @@ def anchor_score_loss(logits: torch.Tensor, target_scores: torch.Tensor, candida
         ce = -log_q_theta.gather(1, teacher.clamp(min=0)[:, None])[:, 0]
     y_pos = torch.where(positive, y, zero)
     q_y = y_pos / y_pos.sum(dim=1, keepdim=True).clamp(min=torch.finfo(y.dtype).tiny)
-    log_q_y = torch.log(torch.where(positive, q_y, torch.ones((), dtype=y.dtype)))  # 0 off P
-    kl = torch.where(positive, q_y * (log_q_y - log_q_theta), zero).sum(dim=1)
+    # 0 log 0 = 0: a positive whose q^Y underflows to 0 (a kernel target far out, float32) adds
+    # nothing, instead of 0 * -inf = NaN in the loss (its gradient, -q^Y, was 0 either way)
+    carries = positive & (q_y > 0)
+    log_q_y = torch.log(torch.where(carries, q_y, torch.ones((), dtype=y.dtype)))  # 0 off P
+    kl = torch.where(carries, q_y * (log_q_y - log_q_theta), zero).sum(dim=1)
     loss = torch.where(has_positive, ce + lambda_kl * kl, torch.zeros((), dtype=logits.dtype))
     return loss, teacher
 

@@ -169,3 +169,16 @@ def test_a_policy_that_reproduces_the_stored_logits_has_zero_der_loss() -> None:
     assert losses.der_loss(u, u, mask).item() == pytest.approx(0.0, abs=1e-12)
     assert losses.der_loss(u + 3.0, u, mask).item() == pytest.approx(0.0, abs=1e-12)  # a shift changes nothing
     assert losses.der_loss(torch.zeros_like(u), u, mask).item() > 0.1
+
+
+def test_a_positive_whose_target_share_underflows_adds_nothing_and_the_loss_stays_finite() -> None:
+    logits = torch.tensor([[2.0, 0.5, -1.0, 0.0]], requires_grad=True)
+    tiny = torch.tensor([[1.0, 1e-45, 0.0, 0.5]])  # 1e-45: a float32 subnormal, y / sum y underflows to 0
+    mask = torch.ones_like(tiny, dtype=torch.bool)
+    for target in ("argmax", "soft"):
+        loss, teacher = losses.anchor_score_loss(logits, tiny, mask, teacher_target=target)
+        assert torch.isfinite(loss).all() and teacher.tolist() == [0]
+        without, _ = losses.anchor_score_loss(logits, torch.tensor([[1.0, 0.0, 0.0, 0.5]]), mask, teacher_target=target)
+        torch.testing.assert_close(loss, without)
+        (g,) = torch.autograd.grad(loss.sum(), logits)
+        assert torch.isfinite(g).all()
