@@ -64,7 +64,8 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--lr", type=float, default=None)
     ap.add_argument("--max-steps", type=int, default=None)
-    ap.add_argument("--target-strategy", choices=targets_lib.STRATEGIES, default=targets_lib.PRETRAIN_STRATEGY)
+    ap.add_argument("--target-strategy", choices=targets_lib.STRATEGIES, default=None,
+                    help="default: the preset's (model.targets.PRESET_STRATEGY)")
     ap.add_argument("--teacher-target", choices=("argmax", "soft"), default=None,
                     help="L_AS's first term (model.train.TrainConfig.teacher_target)")
     ap.add_argument("--stride", type=int, default=5)
@@ -86,7 +87,7 @@ def main() -> None:
     perturb_cfg = dataclasses.replace(perturb_cfg, **perturb_over)
     train_cfg = train_lib.preset_train_config(args.preset, epochs=args.epochs, lr=args.lr, max_steps=args.max_steps,
                                               seed=args.seed, teacher_target=args.teacher_target)
-    target_cfg = targets_lib.TargetConfig(strategy=args.target_strategy)
+    target_cfg = targets_lib.TargetConfig(strategy=targets_lib.pretrain_strategy(args.preset, args.target_strategy))
 
     t0 = time.perf_counter()
     train_set, val_set = train_lib.split_holdout(format_lib.read_scenario_set(args.train)[0])

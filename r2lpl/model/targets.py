@@ -36,6 +36,21 @@ STAND_STILL_SCORE = 1.0  # y of the stop anchor when the expert stands still (it
 # trained on those teachers sped and weaved: 24.3 NR on synth-random; on "distance" targets
 # (same samples, same training) 50.4; "scorer" over the 16 nearest, 33.0.
 PRETRAIN_STRATEGY = "distance"
+# Per planner preset, the strategy its pretraining uses (`pretrain_strategy`). The cpu and paper
+# presets take "gaussian" with the soft cross-entropy (model.train.PRESET_OVERRIDES'
+# teacher_target): against "distance" with the argmax teacher, the same samples and training
+# gave +2.3 / +4.2 NR / R on synth-random and +2.5 / +6.1 on synth-hard (README, "A base that
+# reads the scene", row 5). The tiny preset (tests, smoke runs) keeps "distance".
+PRESET_STRATEGY: dict[str, str] = {"tiny": PRETRAIN_STRATEGY, "cpu": "gaussian", "paper": "gaussian"}
+
+
+def pretrain_strategy(preset: str, strategy: str | None = None) -> str:
+    """The pretraining target strategy: ``strategy`` where given, else the preset's (PRESET_STRATEGY)."""
+    if strategy is not None:
+        return strategy
+    if preset not in PRESET_STRATEGY:
+        raise ValueError(f"unknown preset {preset!r}: choose one of {', '.join(PRESET_STRATEGY)}")
+    return PRESET_STRATEGY[preset]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -110,10 +110,13 @@ class PretrainResult:
 # see ~25k samples, not nuPlan's millions: at lr 1e-4 with 1000 warm-up steps a cpu planner was
 # still far from converged after 30 epochs (3.5k steps, train loss 2.20, falling); lr 5e-4 with
 # 300 warm-up steps reached 1.71 in 12 epochs.
+# The cpu and paper presets train with the soft cross-entropy over the positives, to the
+# "gaussian" kernel targets of their pretraining (model.targets.PRESET_STRATEGY: measured there).
 PRESET_OVERRIDES: dict[str, dict] = {
     "tiny": {"lr": 5e-4, "warmup_steps": 300, "epochs": 20},
-    "cpu": {"lr": 5e-4, "warmup_steps": 300, "epochs": 12},  # hidden 64: 12 epochs fit the hour
-    "paper": {},
+    "cpu": {"lr": 5e-4, "warmup_steps": 300, "epochs": 12,  # hidden 64: 12 epochs fit the hour
+            "teacher_target": "soft"},
+    "paper": {"teacher_target": "soft"},
 }
 
 

@@ -43,9 +43,10 @@ class PretrainConfig:
         "samples per optimiser step; None: the planner preset's (model.train.TrainConfig)", ge=1)] = None
     learning_rate: Annotated[Optional[float], configs.field("peak learning rate; None: the preset's", gt=0.0)
                              ] = None
-    # the default and the measurement behind it: model.targets.PRETRAIN_STRATEGY
-    target_strategy: Annotated[targets_lib.Strategy, configs.field(
-        "expert-state targets (METHOD.md §3, model.targets.TargetConfig.strategy)")] = targets_lib.PRETRAIN_STRATEGY
+    # the presets' strategies and the measurements behind them: model.targets.PRESET_STRATEGY
+    target_strategy: Annotated[Optional[targets_lib.Strategy], configs.field(
+        "expert-state targets (METHOD.md §3, model.targets.TargetConfig.strategy); None: the preset's "
+        "(model.targets.PRESET_STRATEGY)")] = None
     seed: Annotated[int, configs.field("seed of the library, initialisation and batches", ge=0)] = 0
     train: Annotated[dict[str, Any], configs.field("further model.train.TrainConfig fields, passed through")
                      ] = dataclasses.field(default_factory=dict)
@@ -85,6 +86,11 @@ def split_holdout(scenario_set, cfg: PretrainConfig):
     return train.split_holdout(scenario_set, holdout_every(cfg.val_fraction))
 
 
+def target_config(cfg: PretrainConfig) -> targets_lib.TargetConfig:
+    """The expert-state targets of the section: its target_strategy, else the preset's."""
+    return targets_lib.TargetConfig(strategy=targets_lib.pretrain_strategy(cfg.preset, cfg.target_strategy))
+
+
 def expert_samples_of(scenario_set, library, cfg: PretrainConfig, perturbed: bool = False,
                       on_batch: Callable[[int], None] | None = None):
     """Step 2b: expert-state samples of a ScenarioSet with the section's stride and target strategy
@@ -94,7 +100,7 @@ def expert_samples_of(scenario_set, library, cfg: PretrainConfig, perturbed: boo
     from r2lpl.model import perturb, samples, train
 
     return samples.expert_samples(scenario_set, library, planner_config(cfg.preset, library).features,
-                                  targets_lib.TargetConfig(strategy=cfg.target_strategy),
+                                  target_config(cfg),
                                   stride_steps=cfg.stride_steps, workers=cfg.scenarios.workers,
                                   on_batch=on_batch,
                                   perturb_cfg=train.preset_perturb_config(cfg.preset) if perturbed
@@ -136,7 +142,7 @@ def pretrain_from_scenarios(train_set, val_set, cfg: PretrainConfig, out_dir: st
 
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    target_cfg = targets_lib.TargetConfig(strategy=cfg.target_strategy)
+    target_cfg = target_config(cfg)
     figures: dict = {"preset": cfg.preset, "targets": {"strategy": target_cfg.strategy,
                                                        "num_nearest": target_cfg.num_nearest},
                      "train_config": dataclasses.asdict(train_config(cfg))}

@@ -101,7 +101,11 @@ def test_schedule_warms_up_then_decays_to_the_floor() -> None:
 
 
 def test_preset_train_configs_keep_the_papers_schedule_for_paper_and_take_overrides() -> None:
-    assert train.preset_train_config("paper") == train.TrainConfig()  # lr 1e-4, 1000 warm-up, 30 epochs
+    # the paper's schedule (lr 1e-4, 1000 warm-up, 30 epochs), with the soft cross-entropy of the recipe
+    assert train.preset_train_config("paper") == train.TrainConfig(teacher_target="soft")
+    assert train.preset_train_config("tiny").teacher_target == "argmax"
+    assert [targets.pretrain_strategy(p) for p in ("tiny", "cpu", "paper")] == ["distance", "gaussian", "gaussian"]
+    assert targets.pretrain_strategy("cpu", "scorer") == "scorer"
     cpu = train.preset_train_config("cpu", epochs=None, seed=3)
     assert (cpu.lr, cpu.warmup_steps, cpu.epochs, cpu.seed) == (5e-4, 300, 12, 3)
     assert train.preset_train_config("cpu", lr=1e-3).lr == 1e-3
