@@ -122,6 +122,17 @@ class RunConfig(pydantic.BaseModel):
 SECTIONS: dict[str, type] = {name: f.annotation for name, f in RunConfig.model_fields.items() if name != "preset"}
 
 
+# The rules of the rounds the cpu and demo presets take (README, "Probe C with plan consistency
+# over five rounds"): no targets at far states, the expert mix at full weight, and of near-equal
+# corrections the one closest to the policy's own plan. From the kept base on the whole synth-hard
+# they gave 68.1 -> 76.2 NR and 65.9 -> 70.1 R in five rounds, never below the base there,
+# against 70.2 / 66.5 with the first two alone and 69.5 / 62.6 with METHOD.md's. The field
+# defaults (and the tiny and paper presets) stay METHOD.md's.
+ROUND_RULES: dict[str, dict[str, Any]] = {
+    "retrieve": {"classes": ["near", "recoverable"], "plan_weight": 0.1},
+    "lpl": {"expert_mix_ratio": 1.0, "lambda_e": 1.0},
+}
+
 _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # seconds on a laptop: tests, smoke runs
     "tiny": {
@@ -144,7 +155,8 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
                      "scenarios": {"split": "synth-train", "num": 8, "workers": 2}},
         # 6-13 steps/s (batch 24 + memory batch 24, cpu planner) measured on a loaded 2-core machine:
         # the step cap bounds a round at ~1.5-3 min (20 epochs of a few hundred targets fit under it)
-        "lpl": {"epochs": 20, "max_steps": 1000},
+        "retrieve": ROUND_RULES["retrieve"],
+        "lpl": {**ROUND_RULES["lpl"], "epochs": 20, "max_steps": 1000},
         "runner": {"task_runner": "processes", "workers": 2},
         "rocl": {"rounds": 3},
     },
@@ -162,8 +174,8 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
         "pretrain": {"preset": "cpu", "stride_steps": 10, "base_checkpoint": str(DEMO_BASE),
                      "scenarios": {"split": "synth-train", "num": 2, "workers": 2}},
         "rollout": {"shards": 2},
-        "retrieve": {"max_candidates": 256},
-        "lpl": {"epochs": 20, "max_steps": 300},
+        "retrieve": {**ROUND_RULES["retrieve"], "max_candidates": 256},
+        "lpl": {**ROUND_RULES["lpl"], "epochs": 20, "max_steps": 300},
         "runner": {"task_runner": "processes", "workers": 2},
         "rocl": {"rounds": 3, "reference_planners": ["constant-velocity"]},
     },
