@@ -126,7 +126,7 @@ SECTIONS: dict[str, type] = {name: f.annotation for name, f in RunConfig.model_f
 # over five rounds"): no targets at far states, the expert mix at full weight, and of near-equal
 # corrections the one closest to the policy's own plan. From the kept base on the whole synth-hard
 # they gave 68.1 -> 76.2 NR and 65.9 -> 70.1 R in five rounds, never below the base there,
-# against 70.2 / 66.5 with the first two alone and 69.5 / 62.6 with METHOD.md's. The field
+# against 70.2 / 66.5 without plan consistency and 69.5 / 62.6 with METHOD.md's. The field
 # defaults (and the tiny and paper presets) stay METHOD.md's.
 ROUND_RULES: dict[str, dict[str, Any]] = {
     "retrieve": {"classes": ["near", "recoverable"], "plan_weight": 0.1},
