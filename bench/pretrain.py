@@ -25,6 +25,7 @@ import time
 import torch
 
 from r2lpl.model import anchors as anchors_lib
+from r2lpl.model import losses
 from r2lpl.model import planner as planner_lib
 from r2lpl.model import policy
 from r2lpl.model import samples as samples_lib
@@ -66,7 +67,7 @@ def main() -> None:
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--target-strategy", choices=targets_lib.STRATEGIES, default=None,
                     help="default: the preset's (model.targets.PRESET_STRATEGY)")
-    ap.add_argument("--teacher-target", choices=("argmax", "soft"), default=None,
+    ap.add_argument("--teacher-target", choices=losses.TEACHER_TARGETS, default=None,
                     help="L_AS's first term (model.train.TrainConfig.teacher_target)")
     ap.add_argument("--stride", type=int, default=5)
     ap.add_argument("--workers", type=int, default=1)

@@ -247,8 +247,6 @@ def stored_retrieve_config(path: pathlib.Path):
     """The retrieve section a ``targets`` file (or folder) was made with: that of its run when it
     lies in a store (``<store>/<run>/round=<r>/...`` beside ``catalog.duckdb``), so a drawing
     recomputes the scores the run stored; the defaults elsewhere (e.g. `r2lpl r2 --out`)."""
-    import json
-
     from r2lpl.pipeline import config as config_lib
     from r2lpl.storage import catalog as catalog_lib
     from r2lpl.storage import catalog_file
@@ -257,11 +255,8 @@ def stored_retrieve_config(path: pathlib.Path):
     here = path.resolve()
     for root in here.parents:
         if (root / catalog_file.CATALOG_FILE).is_file():
-            run = here.relative_to(root).parts[0]
-            found = catalog_lib.Catalog(root).query("SELECT config FROM runs WHERE run = $run", params={"run": run})
-            if found.num_rows:
-                config = found.column("config")[0].as_py()
-                config = json.loads(config) if isinstance(config, str) else config
+            config = catalog_lib.Catalog(root).run_config(here.relative_to(root).parts[0])
+            if config is not None:
                 return config_lib.section_of("retrieve", config.get("retrieve"))
             break
     return retrieve_lib.RetrievalConfig()

@@ -28,7 +28,6 @@ import functools
 import html
 import importlib
 import io
-import json
 import math
 import os
 import pathlib
@@ -78,12 +77,11 @@ class RunInfo:
 
 
 def run_info(cat: catalog_lib.Catalog, run: str) -> RunInfo:
-    found = rows(cat, "SELECT config FROM runs WHERE run = $run", run=run)
-    if not found:
+    config = cat.run_config(run)
+    if config is None:
         known = [r["run"] for r in rows(cat, "SELECT run FROM runs ORDER BY run")]
         raise ReportError(f"run {run!r} is not in {cat.path} (runs: {', '.join(known) or 'none'}); "
                           "pass --run with one of them, or --store for another store")
-    config = json.loads(found[0]["config"]) if isinstance(found[0]["config"], str) else found[0]["config"]
     scen = config.get("scenarios", {})
     if scen.get("path"):
         rounds_set = pathlib.Path(scen["path"]).name or "scenarios"

@@ -327,6 +327,14 @@ class Catalog:
             "ON CONFLICT (run) DO UPDATE SET config = excluded.config, updated = now()",
             [run, json.dumps(config, sort_keys=True, default=str)])
 
+    def run_config(self, run: str) -> dict | None:
+        """The resolved config ``run`` was registered with (`register_run`); None for a run it lacks."""
+        found = self._read(f"SELECT config FROM {ALIAS}.runs WHERE run = ?", [run])
+        if not found:
+            return None
+        config = found[0][0]
+        return json.loads(config) if isinstance(config, str) else config
+
     def register_artifact(self, run: str, round_: int, stage: str, shard: str | int | None, name: str,
                           file: store_lib.ArtifactFile, format: str, key: str, code_version: str) -> int:
         """Record a complete file (after its atomic write); returns the artifact id.

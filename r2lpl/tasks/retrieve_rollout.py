@@ -232,7 +232,7 @@ def retrieve_frames(scenarios: Sequence[types.Scenario], road_maps: dict, steps:
                                       row=b, policy_anchor=int(ctx.policy_anchor[b, t]))
                 out = retrieve_lib.retrieve_target(scene, library, cfg)
                 outcomes.append(out)
-                rows.append(_target_row(f, scene, out, scene.policy_anchor, cfg, sample_prefix))
+                rows.append(_target_row(f, scene, out, cfg, sample_prefix))
                 if isinstance(out, retrieve_lib.RetrievedTarget):
                     kept.append((scene, out, f))
                     kept_rows.append(b)
@@ -276,7 +276,7 @@ def _empty_samples(feats: features_lib.SceneFeatures | None, library) -> samples
                                  np.zeros((0, anchors_lib.ANCHOR_STEPS, 3), np.float32), library_id=library.id)
 
 
-def _target_row(f: dict, scene: retrieve_lib.SceneState, out: retrieve_lib.Outcome, policy_anchor: int,
+def _target_row(f: dict, scene: retrieve_lib.SceneState, out: retrieve_lib.Outcome,
                 cfg: retrieve_lib.RetrievalConfig, prefix: str) -> dict:
     dev = out.deviation
     hist = scene.ego_history.map(lambda a: a[0]) if scene.ego_history is not None else None
@@ -297,7 +297,7 @@ def _target_row(f: dict, scene: retrieve_lib.SceneState, out: retrieve_lib.Outco
         "target_scores": out.scores.tolist() if kept else [],
         "best_score": float(out.best_score) if out.best_score is not None else None,
         "best_q": nan_none(out.best_q) if kept else None,
-        "policy_anchor_index": policy_anchor if policy_anchor >= 0 else None,
+        "policy_anchor_index": scene.policy_anchor if scene.policy_anchor >= 0 else None,
         "failure_step": f["failure_step"], "steps_to_failure": f["steps_to_failure"],
         "ego_x_m": float(scene.ego_state[0]), "ego_y_m": float(scene.ego_state[1]),
         "ego_heading_rad": float(scene.ego_state[2]), "ego_speed_mps": float(scene.ego_state[3]),
