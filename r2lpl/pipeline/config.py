@@ -296,22 +296,21 @@ def load_config(path: str | os.PathLike | None = None, preset: str | None = None
         raise ConfigError(_one_line(e, "--set override" if in_overrides else source)) from None
 
 
-def _dig_value(d: dict, loc: tuple) -> Any:
+_ABSENT = object()
+
+
+def _dig_value(d: dict, loc: tuple, absent: Any = None) -> Any:
+    """The value at path ``loc`` of nested dicts, ``absent`` where the path is not there."""
     node: Any = d
     for p in loc:
         if not isinstance(node, dict) or p not in node:
-            return None
+            return absent
         node = node[p]
     return node
 
 
 def _dig(d: dict, loc: tuple) -> bool:
-    node: Any = d
-    for p in loc:
-        if not isinstance(node, dict) or p not in node:
-            return False
-        node = node[p]
-    return True
+    return _dig_value(d, loc, _ABSENT) is not _ABSENT
 
 
 def check_inputs(cfg: RunConfig) -> None:

@@ -20,9 +20,12 @@ from r2lpl.sim import runner, types
 
 DEFAULT_BATCH_SIZE = 64
 
+# what the drive hit first at fault (metrics.first_at_fault_collision): null where nothing
+FIRST_COLLISION_FIELDS = (("at_fault_collision_step", pa.int32()), ("at_fault_collision_type", pa.string()),
+                          ("at_fault_collision_object", pa.string()))
 METRICS_SCHEMA = pa.schema(
     [("scenario_id", pa.string()), ("scenario_type", pa.string()), ("score", pa.float64())]
-    + [(name, pa.float64()) for name in metrics_lib.METRIC_NAMES]
+    + [(name, pa.float64()) for name in metrics_lib.METRIC_NAMES] + list(FIRST_COLLISION_FIELDS)
 )
 
 
@@ -61,17 +64,27 @@ def metric_rows(results: Sequence[runner.SimulationResult]) -> pa.Table:
         cols["score"] += m.score.tolist()
         for name in metrics_lib.METRIC_NAMES:
             cols[name] += m.values[name].tolist()
+        first = metrics_lib.first_at_fault_collision(m.signals)
+        for b in range(res.batch.size):
+            hit = bool(first.happened[b])
+            cols["at_fault_collision_step"].append(int(first.step[b] - res.batch.offset[b]) if hit else None)
+            cols["at_fault_collision_type"].append(first.kind_name(b))
+            cols["at_fault_collision_object"].append(first.category_name(b))
     return pa.table(cols, schema=METRICS_SCHEMA)
 
 
 def summarise(table: pa.Table) -> dict:
-    """Benchmark score = mean per-scenario score × 100; per-metric and per-type means."""
+    """Benchmark score = mean per-scenario score × 100; per-metric and per-type means; the drives
+    per object first hit at fault."""
     score = table.column("score").to_numpy()
     out = {
         "score": float(score.mean() * 100) if len(score) else float("nan"),
         "num_scenarios": int(table.num_rows),
         "metrics": {n: float(table.column(n).to_numpy().mean()) for n in metrics_lib.METRIC_NAMES},
     }
+    if "at_fault_collision_object" in table.column_names:  # what the drives hit first at fault: object -> drives
+        hit = [o for o in table.column("at_fault_collision_object").to_pylist() if o is not None]
+        out["at_fault_collision_objects"] = {o: hit.count(o) for o in sorted(set(hit))}
     types_col = np.array(table.column("scenario_type").to_pylist())
     out["by_type"] = {
         t: {"score": float(score[types_col == t].mean() * 100), "num_scenarios": int((types_col == t).sum())}

@@ -95,7 +95,8 @@ class EpisodeMetrics:
     Signals (float ones NaN outside the drive): ``min_ttc_s`` (inf where nothing is in reach),
     ``at_fault_collision`` (a new at-fault collision), ``any_collision`` (the ego box touches
     an object), ``collision_type`` (int8 `collisions.CollisionType` of the step's new
-    collision, -1 none), ``off_road_m`` (worst corner's distance outside the drivable
+    collision, -1 none), ``collision_category`` (int8 `types.ObjectCategory` of the object
+    of that collision, -1 none), ``off_road_m`` (worst corner's distance outside the drivable
     surface), ``ego_lane`` (-1 off lanes), ``lane_s``, ``in_multiple_lanes`` (not within one
     lane or linked lanes, incl. off the lanes), ``in_intersection``, ``progress_m`` /
     ``expert_progress_m`` (along the route since the first step), ``speed_limit_mps``,
@@ -108,6 +109,41 @@ class EpisodeMetrics:
     values: dict[str, np.ndarray]  # metric name -> (B,)
     score: np.ndarray  # (B,)
     signals: dict[str, np.ndarray]  # name -> (B, T)
+
+
+@dataclasses.dataclass(frozen=True)
+class FirstCollision:
+    """Each drive's first at-fault collision, (B,) arrays: the aligned step (-1 none), its
+    `collisions.CollisionType` and the `types.ObjectCategory` of the object hit (-1 none)."""
+
+    step: np.ndarray  # int64
+    kind: np.ndarray  # int8
+    category: np.ndarray  # int8
+
+    @property
+    def happened(self) -> np.ndarray:
+        return self.step >= 0
+
+    def kind_name(self, b: int) -> str | None:
+        """e.g. 'stopped_track'; None where row b has no at-fault collision."""
+        return collisions.CollisionType(int(self.kind[b])).name.lower() if self.step[b] >= 0 else None
+
+    def category_name(self, b: int) -> str | None:
+        """e.g. 'pedestrian' (FORMAT.md's category names); None where row b has none."""
+        return types.ObjectCategory(int(self.category[b])).name.lower() if self.step[b] >= 0 else None
+
+
+def first_at_fault_collision(signals: dict[str, np.ndarray]) -> FirstCollision:
+    """What each drive hit first at fault (the collision that METRICS.md's
+    no_ego_at_fault_collisions counts first), from `evaluate_episodes`' signals."""
+    at_fault = np.asarray(signals["at_fault_collision"], bool)
+    happened = at_fault.any(1)
+    step = np.where(happened, at_fault.argmax(1), -1)
+    rows, at = np.arange(len(step)), np.maximum(step, 0)
+    none = np.int8(collisions.NO_COLLISION)
+    kind = np.where(happened, signals["collision_type"][rows, at], none).astype(np.int8)
+    category = np.where(happened, signals["collision_category"][rows, at], none).astype(np.int8)
+    return FirstCollision(step.astype(np.int64), kind, category)
 
 
 def episode_score(values: dict[str, np.ndarray]) -> np.ndarray:
@@ -329,7 +365,8 @@ def evaluate_episodes(inputs: EpisodeInputs) -> EpisodeMetrics:
     pairs = collisions.candidate_pairs(ego, objects, collisions.TTC_HORIZON_S, swept=True)
     col = collisions.find_collisions(ego, objects, context, pairs)
     ttc = collisions.time_to_collision(ego, objects, col, context, pairs)
-    sig["at_fault_collision"], sig["collision_type"] = collisions.step_collision_signals(col, shape)
+    sig["at_fault_collision"], sig["collision_type"], sig["collision_category"] = collisions.step_collision_signals(
+        col, shape)
     sig["any_collision"] = col.overlap
     sig["min_ttc_s"] = np.where(valid, ttc, np.nan)
 

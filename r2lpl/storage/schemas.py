@@ -57,6 +57,18 @@ def _ids() -> list[pa.Field]:
     ]
 
 
+def _first_collision() -> list[pa.Field]:
+    """What the drive hit first at fault (sim.metrics.first_at_fault_collision)."""
+    return [
+        _f("at_fault_collision_step", pa.int32(), "Step (0.1 s from the scenario start) of the drive's first "
+           "at-fault collision; NULL if none (and in files written before these columns).", True),
+        _f("at_fault_collision_type", pa.string(), "Its collision class: stopped_track | active_front | active_lateral "
+           "(METRICS.md; sim.collisions.CollisionType); NULL if none.", True),
+        _f("at_fault_collision_object", pa.string(), "Category of the object hit (FORMAT.md: vehicle, pedestrian, bicycle, "
+           "traffic_cone, barrier, czone_sign, generic_object); NULL if none.", True),
+    ]
+
+
 def _ego(prefix: str = "ego") -> list[pa.Field]:
     return [
         _f(f"{prefix}_x_m", pa.float64(), f"{prefix} rear-axle x in the map frame [m]."),
@@ -97,6 +109,7 @@ METRICS = _schema("metrics", "One row per scenario of one closed-loop evaluation
     *_ids(),
     _f("score", pa.float64(), "Per-scenario benchmark score in [0, 1] (METRICS.md)."),
     *(_f(name, pa.float64(), f"Per-scenario metric {name} in [0, 1] (METRICS.md).") for name in METRIC_NAMES),
+    *_first_collision(),
 ])
 
 SCORES = _schema("scores", "One row per evaluated (split, protocol, planner): the benchmark summary.", [
@@ -151,6 +164,7 @@ ROLLOUT_EVENTS = _schema("rollout_events", "One row per scenario of pi_r's NR ro
     _f("num_mined", pa.int32(), "Mined steps of the scenario (METHOD.md §4 I_r)."),
     _f("score", pa.float64(), "Per-scenario NR benchmark score in [0, 1] of the full drive (METRICS.md)."),
     *(_f(name, pa.float64(), f"Per-scenario metric {name} in [0, 1] of the full drive.") for name in METRIC_NAMES),
+    *_first_collision(),
 ])
 
 MINED_FRAMES = _schema("mined_frames", "One row per mined step t in I_r (METHOD.md §4 credit windows).", [

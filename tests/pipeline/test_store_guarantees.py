@@ -111,7 +111,7 @@ def sql_examples(path: pathlib.Path) -> list[str]:
 def test_every_documented_sql_example_runs_and_the_score_examples_match_the_round_table(store_a) -> None:
     examples = sql_examples(REPO / "docs" / "sql_examples.md")
     squash = lambda q: " ".join(q.split())  # noqa: E731
-    assert len(examples) == 15
+    assert len(examples) == 16
     assert [squash(q) for q in sql_examples(REPO / "README.md")] == [squash(q) for q in examples]  # one set
     cat = catalog_lib.Catalog(store_a)
     results = [cat.query(q.replace("synth-hard", SET)).to_pylist() for q in examples]  # every one runs
@@ -130,6 +130,10 @@ def test_every_documented_sql_example_runs_and_the_score_examples_match_the_roun
         assert sum(x["score"] * x["n"] for x in part) / sum(x["n"] for x in part) == pytest.approx(score, abs=0.01)
     # 4. the policy's scenarios only: as many per round as the round table's
     assert {x["round"] for x in results[3]} == {0, 1}
+    # 16. what the policy hit: the at-fault drives of the policy's NR evaluations, each once
+    hits = cat.query("SELECT count(*) AS n FROM metrics WHERE run = 'demo' AND shard LIKE '%.NR.checkpoint%' "
+                     "AND no_ego_at_fault_collisions < 1").column("n")[0].as_py()
+    assert sum(r["drives"] for r in results[15]) == hits
     # the views and tables the others read are filled on this store
     for i in (4, 5, 6, 8, 9, 13, 14):  # (8, 11 and 13 ask for rounds 2-4, 12 for a failure)
         assert results[i], f"example {i + 1} returned no row"

@@ -112,6 +112,28 @@ def test_rear_ending_a_stopped_car_is_at_fault_and_zeroes_the_score(road) -> Non
     assert out.score[0] == 0.0
 
 
+def test_first_at_fault_collision_names_the_object_hit_and_ignores_collisions_not_at_fault(road) -> None:
+    # row 0 drives into a cone (x = 30) and then a stopped car (x = 60): the cone is the first
+    # at-fault hit. Row 1 waits and is rear-ended (not at fault): no at-fault record.
+    n = 100
+    drive = metrics.evaluate_episodes(episode(road, constant_speed(0.0, 10.0, n), [
+        (track(30.0, 0.0, vx=0.0, vy=0.0, length=0.5, width=0.5, num_steps=n), V.TRAFFIC_CONE),
+        (track(60.0, 0.0, vx=0.0, vy=0.0, length=4.5, width=2.0, num_steps=n), V.VEHICLE)]))
+    waiting = metrics.evaluate_episodes(episode(road, dict(x=np.full(60, 50.0), y=0.0, heading=0.0,
+                                                           speed=np.zeros(60)),
+                                                [(track(20.0 + 8.0 * DT * np.arange(60), 0.0, length=4.5,
+                                                        width=2.0), V.PEDESTRIAN)]))
+    first = metrics.first_at_fault_collision(drive.signals)
+    cone_step = int(np.ceil((30.0 - 0.25 - EGO_HALF_LENGTH) / 1.0))  # the ego front meets the cone's rear
+    assert first.step.tolist() == [cone_step]
+    assert first.category_name(0) == "traffic_cone" and first.kind_name(0) == "stopped_track"
+    assert drive.signals["collision_category"][0, np.flatnonzero(drive.signals["at_fault_collision"][0])].tolist() \
+        == [V.TRAFFIC_CONE, V.VEHICLE]
+    none = metrics.first_at_fault_collision(waiting.signals)
+    assert waiting.signals["collision_category"][0].max() == V.PEDESTRIAN  # the contact is recorded ...
+    assert none.step.tolist() == [-1] and none.category_name(0) is None and none.kind_name(0) is None  # ... not at fault
+
+
 def test_being_rear_ended_while_waiting_is_not_at_fault(road) -> None:
     # the ego waits at x = 50; a car comes from behind at 8 m/s and drives into it
     ego = dict(x=np.full(60, 50.0), y=0.0, heading=0.0, speed=np.zeros(60))

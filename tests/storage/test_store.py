@@ -107,7 +107,8 @@ def test_metrics_schema_agrees_with_the_simulators() -> None:
     ours = schemas.SCHEMAS["metrics"]
     assert ours.names == evaluation.METRICS_SCHEMA.names
     assert ours.types == evaluation.METRICS_SCHEMA.types
-    assert schemas.SCORES.names[-len(schemas.METRIC_NAMES):] == [f"mean_{n}" for n in evaluation.METRICS_SCHEMA.names[3:]]
+    assert evaluation.METRICS_SCHEMA.names[3:3 + len(schemas.METRIC_NAMES)] == list(schemas.METRIC_NAMES)
+    assert schemas.SCORES.names[-len(schemas.METRIC_NAMES):] == [f"mean_{n}" for n in schemas.METRIC_NAMES]
 
 
 def test_every_column_is_documented_and_none_shadows_a_path_column() -> None:

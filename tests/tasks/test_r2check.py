@@ -26,6 +26,9 @@ def test_targets_avoid_the_collision_that_keep_going_runs_into(blocked) -> None:
     res = r2check.r2check(sset.scenarios, rm, keep_going)
     s = res.summary
     assert all(e["failure_kind"] == "collision" for e in res.events.to_pylist())
+    # what it hit, at t_F: the stopped car ahead, from behind
+    assert all((e["at_fault_collision_object"], e["at_fault_collision_type"], e["at_fault_collision_step"]) ==
+               ("vehicle", "stopped_track", e["failure_step"]) for e in res.events.to_pylist())
     assert s["mined"] == res.targets.num_rows == s["retrieved"] + s["discarded"]
     assert s["by_reason"]["failure"]["frames"] > 0
     rs = s["resim"]

@@ -54,6 +54,10 @@ def test_rows_stop_at_the_first_failure_and_events_carry_the_full_nr_score(rolle
         assert len(steps) == e["num_steps"] and steps == list(range(steps[0], steps[0] + len(steps)))
         if e["failure_step"] is not None:
             assert steps[-1] == e["failure_step"] and e["failure_kind"] in ("collision", "off_road")
+        if e["failure_kind"] == "collision":  # t_F is the first at-fault collision: the same record
+            assert e["at_fault_collision_step"] == e["failure_step"]
+        hit = e["no_ego_at_fault_collisions"] < 1.0
+        assert (e["at_fault_collision_step"] is not None) == hit == (e["at_fault_collision_type"] is not None)
         b = rb.result.batch.scenario_ids.index(sid)
         assert e["score"] == pytest.approx(float(rb.result.metrics.score[b]))  # the whole drive's score
         assert e["protocol"] == "NR"
