@@ -64,8 +64,8 @@ def _first_collision() -> list[pa.Field]:
            "at-fault collision; NULL if none (and in files written before these columns).", True),
         _f("at_fault_collision_type", pa.string(), "Its collision class: stopped_track | active_front | active_lateral "
            "(METRICS.md; sim.collisions.CollisionType); NULL if none.", True),
-        _f("at_fault_collision_object", pa.string(), "Category of the object hit (FORMAT.md: vehicle, pedestrian, bicycle, "
-           "traffic_cone, barrier, czone_sign, generic_object); NULL if none.", True),
+        _f("at_fault_collision_object", pa.string(), "Category of the object hit (FORMAT.md: vehicle, pedestrian, "
+           "bicycle, traffic_cone, barrier, czone_sign, generic_object); NULL if none.", True),
     ]
 
 

@@ -131,7 +131,8 @@ def test_first_at_fault_collision_names_the_object_hit_and_ignores_collisions_no
         == [V.TRAFFIC_CONE, V.VEHICLE]
     none = metrics.first_at_fault_collision(waiting.signals)
     assert waiting.signals["collision_category"][0].max() == V.PEDESTRIAN  # the contact is recorded ...
-    assert none.step.tolist() == [-1] and none.category_name(0) is None and none.kind_name(0) is None  # ... not at fault
+    # ... but not at fault
+    assert none.step.tolist() == [-1] and none.category_name(0) is None and none.kind_name(0) is None
 
 
 def test_being_rear_ended_while_waiting_is_not_at_fault(road) -> None:
