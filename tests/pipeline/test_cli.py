@@ -30,12 +30,15 @@ def test_evaluate_writes_metrics_and_summary_with_the_metric_names(scenario_dir,
                                   "--controller", "perfect", "--agents", "log", "--out", str(out)])
     assert res.exit_code == 0, res.output
     table = pq.read_table(out / "metrics.parquet")
-    assert table.column_names == ["scenario_id", "scenario_type", "score", *metrics.METRIC_NAMES]
+    assert table.column_names == ["scenario_id", "scenario_type", "score", *metrics.METRIC_NAMES,
+                                  "at_fault_collision_step", "at_fault_collision_type", "at_fault_collision_object"]
+    assert table.column("at_fault_collision_object").to_pylist() == [None, None]  # the expert hits nothing
     assert table.column("scenario_id").to_pylist() == ["s0", "s1"]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["num_scenarios"] == 2
     assert summary["score"] == pytest.approx(100 * sum(table.column("score").to_pylist()) / 2)
     assert set(summary["metrics"]) == set(metrics.METRIC_NAMES)
+    assert summary["at_fault_collision_objects"] == {}
     assert "no_ego_at_fault_collisions" in res.output  # the printed table
 
 
