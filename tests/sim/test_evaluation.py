@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import scenes
 from r2lpl.sim import evaluation, types
-from tests.sim import scenes
 
 
 def test_metric_rows_name_the_object_a_drive_hit_first_and_leave_clean_drives_null() -> None:
