@@ -351,14 +351,19 @@ def step_collision_signals(col: Collisions, shape: tuple[int, int]
     """(B, T) flags of new at-fault collisions, (B, T) int8 type of the step's new collision
     and (B, T) int8 `types.ObjectCategory` of the object it is with (an at-fault one where
     there are several; NO_COLLISION where none)."""
-    at_fault = np.zeros(shape, dtype=bool)
-    at_fault[col.b[col.at_fault], col.t[col.at_fault]] = True
     kind = np.full(shape, NO_COLLISION, dtype=np.int8)
     category = np.full(shape, NO_COLLISION, dtype=np.int8)
     order = np.argsort(col.at_fault, kind="stable")  # at-fault ones last, so they are written
     kind[col.b[order], col.t[order]] = col.kind[order]
     category[col.b[order], col.t[order]] = col.category[order]
-    return at_fault, kind, category
+    return at_fault_steps(col, shape), kind, category
+
+
+def at_fault_steps(col: Collisions, shape: tuple[int, int]) -> np.ndarray:
+    """(B, T) flags of the steps with a new at-fault collision."""
+    at_fault = np.zeros(shape, dtype=bool)
+    at_fault[col.b[col.at_fault], col.t[col.at_fault]] = True
+    return at_fault
 
 
 def time_to_collision(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context: LaneContext,
@@ -384,7 +389,7 @@ def time_to_collision(ego: EgoBoxes, obj: ObjectBoxes, col: Collisions, context:
     ttc = np.full((num_rows, num_steps), np.inf)
     horizon_s = TTC_STEP_S * min(TTC_NUM_STEPS, int(np.floor(horizon_s / TTC_STEP_S + 1e-6)))
     pairs = pairs if pairs is not None else candidate_pairs(ego, obj, horizon_s)
-    at_fault_step = step_collision_signals(col, (num_rows, num_steps))[0]
+    at_fault_step = at_fault_steps(col, (num_rows, num_steps))
     if compiled:
         return _compiled_ttc(ego, obj, col, context, pairs, horizon_s, ttc, at_fault_step, bound_s)
     keep = np.abs(ego.speed.reshape(-1)[pairs.ef]) > TTC_STOPPED_SPEED_MPS

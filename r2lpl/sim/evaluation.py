@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import os
@@ -64,13 +65,19 @@ def metric_rows(results: Sequence[runner.SimulationResult]) -> pa.Table:
         cols["score"] += m.score.tolist()
         for name in metrics_lib.METRIC_NAMES:
             cols[name] += m.values[name].tolist()
-        first = metrics_lib.first_at_fault_collision(m.signals)
-        for b in range(res.batch.size):
-            hit = bool(first.happened[b])
-            cols["at_fault_collision_step"].append(int(first.step[b] - res.batch.offset[b]) if hit else None)
-            cols["at_fault_collision_type"].append(first.kind_name(b))
-            cols["at_fault_collision_object"].append(first.category_name(b))
+        for name, values in first_collision_columns(res).items():
+            cols[name] += values
     return pa.table(cols, schema=METRICS_SCHEMA)
+
+
+def first_collision_columns(res: runner.SimulationResult) -> dict[str, list]:
+    """FIRST_COLLISION_FIELDS of a simulated batch, a value per row: the step (from the
+    scenario's start), the class and the object of its first at-fault collision; None where none."""
+    first = metrics_lib.first_at_fault_collision(res.metrics.signals)
+    rows = range(res.batch.size)
+    step = [int(first.step[b] - res.batch.offset[b]) if first.happened[b] else None for b in rows]
+    return dict(zip([name for name, _ in FIRST_COLLISION_FIELDS],
+                    (step, [first.kind_name(b) for b in rows], [first.category_name(b) for b in rows])))
 
 
 def summarise(table: pa.Table) -> dict:
@@ -83,8 +90,8 @@ def summarise(table: pa.Table) -> dict:
         "metrics": {n: float(table.column(n).to_numpy().mean()) for n in metrics_lib.METRIC_NAMES},
     }
     if "at_fault_collision_object" in table.column_names:  # what the drives hit first at fault: object -> drives
-        hit = [o for o in table.column("at_fault_collision_object").to_pylist() if o is not None]
-        out["at_fault_collision_objects"] = {o: hit.count(o) for o in sorted(set(hit))}
+        hit = collections.Counter(o for o in table.column("at_fault_collision_object").to_pylist() if o is not None)
+        out["at_fault_collision_objects"] = dict(sorted(hit.items()))
     types_col = np.array(table.column("scenario_type").to_pylist())
     out["by_type"] = {
         t: {"score": float(score[types_col == t].mean() * 100), "num_scenarios": int((types_col == t).sum())}

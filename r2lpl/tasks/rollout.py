@@ -31,6 +31,7 @@ import pydantic
 
 from r2lpl import configs
 from r2lpl.sim import controller as controller_lib
+from r2lpl.sim import evaluation
 from r2lpl.sim import metrics as metrics_lib
 from r2lpl.sim import planners as planners_lib
 from r2lpl.sim import runner as runner_lib
@@ -257,7 +258,7 @@ def events_table(rb: RolloutBatch, planner: str) -> pa.Table:
     batch = res.batch
     t_f = rb.mined.first_failure
     failed = t_f < batch.num_steps
-    first = metrics_lib.first_at_fault_collision(res.metrics.signals)
+    first = evaluation.first_collision_columns(res)
     rows = []
     for i, s in enumerate(batch.scenarios):
         rows.append({
@@ -270,7 +271,6 @@ def events_table(rb: RolloutBatch, planner: str) -> pa.Table:
             "num_mined": int((rb.mined.row == i).sum()),
             "score": float(res.metrics.score[i]),
             **{k: float(res.metrics.values[k][i]) for k in metrics_lib.METRIC_NAMES},
-            "at_fault_collision_step": int(first.step[i] - batch.offset[i]) if first.happened[i] else None,
-            "at_fault_collision_type": first.kind_name(i), "at_fault_collision_object": first.category_name(i),
+            **{name: values[i] for name, values in first.items()},
         })
     return schemas.conform("rollout_events", pa.Table.from_pylist(rows, schema=schemas.SCHEMAS["rollout_events"]))
