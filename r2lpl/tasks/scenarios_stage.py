@@ -126,7 +126,7 @@ def scenario_index(root: str, ref: ScenarioSetRef) -> list[tuple[str, str]]:
     return list(zip(t.column("map_id").to_pylist(), t.column("scenario_id").to_pylist()))
 
 
-@task(name="scenarios", cache_policy=NO_CACHE, task_run_name="scenarios-{cfg.split}")
+@task(name="scenarios", cache_policy=NO_CACHE, task_run_name="scenarios-{cfg.set_name}")
 def scenarios_task(root: str, run: str, cfg: scenarios_lib.ScenariosConfig) -> ScenarioSetRef:
     """Make (or find) the run's scenario set."""
     return make_scenarios(root, run, cfg)
