@@ -124,10 +124,12 @@ SECTIONS: dict[str, type] = {name: f.annotation for name, f in RunConfig.model_f
 
 # The rules of the rounds the cpu and demo presets take (README, "Probe C with plan consistency
 # over five rounds"): no targets at far states, the expert mix at full weight, and of near-equal
-# corrections the one closest to the policy's own plan. From the kept base on the whole synth-hard
-# they gave 68.1 -> 76.2 NR and 65.9 -> 70.1 R in five rounds, never below the base there,
-# against 70.2 / 66.5 without plan consistency and 69.5 / 62.6 with METHOD.md's. The field
-# defaults (and the tiny and paper presets) stay METHOD.md's.
+# corrections the one closest to the policy's own plan. From the row-4 base on the whole
+# synth-hard they gave 68.1 -> 76.2 NR and 65.9 -> 70.1 R in five rounds, never below the base
+# there, against 70.2 / 66.5 without plan consistency and 69.5 / 62.6 with METHOD.md's; from the
+# kept row-5 base 70.6 -> 81.4 NR and 72.0 -> 80.5 R ("Five rounds from the kept base"). lambda_E
+# = 2 was measured over five rounds and not taken (77.9 / 73.3 at round 5; "lambda_E = 2 over five
+# rounds"). The field defaults (and the tiny and paper presets) stay METHOD.md's.
 ROUND_RULES: dict[str, dict[str, Any]] = {
     "retrieve": {"classes": ["near", "recoverable"], "plan_weight": 0.1},
     "lpl": {"expert_mix_ratio": 1.0, "lambda_e": 1.0},

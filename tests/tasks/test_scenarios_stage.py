@@ -1,4 +1,4 @@
-"""The scenarios stage names its task run and its store folder after the set it makes or reads."""
+"""The scenarios stage names its task run after the set it makes or reads (the store folder's name, cfg.set_name)."""
 from r2lpl.tasks import scenarios as scenarios_lib
 from r2lpl.tasks import scenarios_stage
 
