@@ -5,7 +5,8 @@ Training restricts the policy to a candidate subset C(s): every supervised ancho
 teacher always among them) plus random anchors as negatives; `dense_candidate_targets`
 lays the targets out over those candidates, `anchor_score_loss` is L_AS.
 METHOD.md §6 (LPL) adds `der_loss`, the dark-experience replay term L_DER over a memory
-sample's stored dimensions, and `lpl_objective`, the weighted sum of the round's four terms.
+sample's stored dimensions, and `lpl_objective`, the weighted sum of the round's four terms (and
+our optional fifth).
 """
 
 from __future__ import annotations
@@ -193,7 +194,10 @@ def der_loss(logits_stored: torch.Tensor, stored_response: torch.Tensor, mask: t
 
 def lpl_objective(loss_new: torch.Tensor, loss_replay: torch.Tensor, loss_der: torch.Tensor,
                   loss_expert: torch.Tensor, lambda_rep: float = 1.0, lambda_der: float = 0.25,
-                  lambda_e: float = 0.25) -> torch.Tensor:
+                  lambda_e: float = 0.25, loss_expert_der: torch.Tensor | float = 0.0,
+                  lambda_expert_der: float = 0.0) -> torch.Tensor:
     """METHOD.md §6: L = E_D L_AS + λ_rep E_M L_AS + λ_DER E_M L_DER + λ_E E_DE L_AS, from the four
-    batch means (scalars; a term that is switched off or has no sample is passed as 0)."""
-    return loss_new + lambda_rep * loss_replay + lambda_der * loss_der + lambda_e * loss_expert
+    batch means (scalars; a term that is switched off or has no sample is passed as 0). Ours, off
+    by default: + λ_ED E_DE L_DER against the round's starting policy (`LPLConfig.lambda_expert_der`)."""
+    return (loss_new + lambda_rep * loss_replay + lambda_der * loss_der + lambda_e * loss_expert
+            + lambda_expert_der * loss_expert_der)

@@ -80,6 +80,10 @@ class LPLConfig:
         "share of the soft target spread evenly over the positives (code: 0.1-0.2)", ge=0.0, lt=1.0)] = 0.1
     der_target: Annotated[DerTarget, configs.field(
         "u_x of L_DER: the policy's own logits at memory entry (DER) | the retrieved scores (code)")] = "logits"
+    lambda_expert_der: Annotated[float, configs.field(
+        "λ_ED on E_{D_E^r} KL(softmax(o_{r-1}/ε_d) ‖ softmax(o_θ/ε_d)) at each expert sample's target "
+        "anchors: the expert states keep the round's starting policy's response, as L_DER does for M_r, "
+        "which is empty in round 1 (ours); 0: METHOD.md", ge=0.0)] = 0.0
     holdout_fraction: Annotated[float, configs.field(
         "share of the round's scenarios kept out of D_r (held-out top-1); 0: none", ge=0.0, lt=1.0)] = 0.1
     diagnostics_samples: Annotated[int, configs.field(
@@ -290,6 +294,7 @@ class _Rows:
     num_expert: int
     num_memory: int
     new_source: str  # "new", or "expert" when the expert samples are D (expert-log SFT)
+    expert_response: torch.Tensor | None = None  # (e, T) o_{r-1} at the expert rows' target ids (λ_ED on)
 
     def source_of(self, g: np.ndarray) -> np.ndarray:
         """(R,) source names of global rows g."""
@@ -328,6 +333,24 @@ def _layout(new, memory, memory_response, expert, cfg) -> tuple[_Rows, np.ndarra
     return rows, expert_index, local
 
 
+@torch.no_grad()
+def starting_response(model: torch.nn.Module, rows: _Rows, batch: int = 256) -> torch.Tensor:
+    """(e, T) o_{r-1}: the round's starting policy's logits at each expert row's target anchors
+    (0 where padded), taken before the first step in eval mode, as `diagnostics.policy_response`
+    takes a memory sample's stored response."""
+    n, e = rows.num_new, rows.num_expert
+    ids = rows.target_ids[n:n + e]
+    out = torch.zeros(ids.shape)
+    was_training = model.training
+    model.eval()
+    for lo in range(0, e, batch):
+        hi = min(e, lo + batch)
+        z = model(rows.feats.take(torch.arange(n + lo, n + hi)), ids[lo:hi].clamp(min=0))  # (b, T)
+        out[lo:hi] = torch.where(ids[lo:hi] >= 0, z, torch.zeros((), dtype=z.dtype)).float()
+    model.train(was_training)
+    return out
+
+
 def _stored_logits(model, feats_mem, logits_mem: torch.Tensor, cand_mem: torch.Tensor,
                    resp_ids: torch.Tensor) -> torch.Tensor:
     """o_θ at the stored anchors (B, W): gathered from the L_AS forward where every stored id is
@@ -343,7 +366,7 @@ def _stored_logits(model, feats_mem, logits_mem: torch.Tensor, cand_mem: torch.T
 @dataclasses.dataclass(frozen=True)
 class _BatchTerms:
     """One step's batch (global rows ``idx`` = the stream batch, then ``mem`` the memory batch)
-    and its four loss terms; ``loss_as`` (B,) per row, ``der`` (Bm,) per memory row (None: off)."""
+    and its loss terms; ``loss_as`` (B,) per row, ``der`` (Bm,) per memory row (None: off)."""
 
     idx: torch.Tensor
     mem: np.ndarray
@@ -353,6 +376,7 @@ class _BatchTerms:
     l_rep: torch.Tensor
     l_der: torch.Tensor
     l_exp: torch.Tensor
+    l_exp_der: torch.Tensor  # λ_ED's term (0: off)
 
 
 def round_terms(model, rows: _Rows, main: np.ndarray, mem: np.ndarray, n: int, e: int, k: int, cfg: LPLConfig,
@@ -374,6 +398,15 @@ def round_terms(model, rows: _Rows, main: np.ndarray, mem: np.ndarray, n: int, e
     zero = logits.new_zeros(())
     l_new = losses.mean_over_valid(loss_as[:b], valid[:b] & is_new)
     l_exp = losses.mean_over_valid(loss_as[:b], valid[:b] & ~is_new) if e else zero
+    l_exp_der = zero
+    if rows.expert_response is not None and e:
+        sel = torch.from_numpy(np.flatnonzero(main >= n))  # the expert rows of the stream batch
+        if len(sel):
+            e_ids = ids[sel]
+            o = _stored_logits(model, feats.take(sel), logits[sel], cand[sel], e_ids)  # (Be, T)
+            e_mask = e_ids >= 0
+            ed = losses.der_loss(o, rows.expert_response[torch.from_numpy(main[sel.numpy()] - n)], e_mask, cfg.eps_d)
+            l_exp_der = losses.mean_over_valid(ed, e_mask.any(1))
     l_rep, l_der, der = zero, zero, None
     if len(mem):
         l_rep = losses.mean_over_valid(loss_as[b:], valid[b:])
@@ -384,7 +417,7 @@ def round_terms(model, rows: _Rows, main: np.ndarray, mem: np.ndarray, n: int, e
             r_mask = r_ids >= 0
             der = losses.der_loss(o, r_val, r_mask, cfg.eps_d)
             l_der = losses.mean_over_valid(der, r_mask.any(1))
-    return _BatchTerms(idx, mem, loss_as, der, l_new, l_rep, l_der, l_exp)
+    return _BatchTerms(idx, mem, loss_as, der, l_new, l_rep, l_der, l_exp, l_exp_der)
 
 
 def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progress) -> RoundTrainResult:
@@ -393,6 +426,8 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
     gen = torch.Generator().manual_seed(cfg.seed)  # shuffles, memory draws, negatives
     rows, expert_index, local = _layout(new, memory, memory_response, expert, cfg)
     n, e, m = rows.num_new, rows.num_expert, rows.num_memory
+    if cfg.lambda_expert_der > 0 and e:
+        rows.expert_response = starting_response(model, rows)
     has_pos = ((rows.target_ids >= 0) & (rows.target_scores > 0)).any(1).numpy()
     stream = np.flatnonzero(has_pos[:n + e])  # D_r ∪ D_E^r rows that carry a loss
     mem_rows = n + e + np.flatnonzero(has_pos[n + e:])  # memory rows that carry a loss
@@ -427,7 +462,8 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
     def batch_loss(main: np.ndarray) -> tuple[torch.Tensor, _BatchTerms]:
         terms = round_terms(model, rows, main, memory_batch(), n, e, k, cfg, gen)
         total_loss = losses.lpl_objective(terms.l_new, terms.l_rep, terms.l_der, terms.l_exp,
-                                          cfg.lambda_rep, cfg.lambda_der, cfg.lambda_e)
+                                          cfg.lambda_rep, cfg.lambda_der, cfg.lambda_e,
+                                          terms.l_exp_der, cfg.lambda_expert_der)
         return total_loss, terms
 
     def after_step(st: loop.Step) -> None:
@@ -443,7 +479,8 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
         info = {"step": st.step, "total_steps": st.total_steps, "epoch": st.epoch, "lr": st.lr,
                 "loss": float(st.loss.detach()), "loss_new": float(terms.l_new.detach()),
                 "loss_replay": float(terms.l_rep.detach()), "loss_der": float(terms.l_der.detach()),
-                "loss_expert": float(terms.l_exp.detach()), "samples_per_s": forwarded / max(st.train_seconds, 1e-9)}
+                "loss_expert": float(terms.l_exp.detach()), "loss_expert_der": float(terms.l_exp_der.detach()),
+                "samples_per_s": forwarded / max(st.train_seconds, 1e-9)}
         history.append(info)
         if on_progress:
             on_progress(info)

@@ -109,6 +109,41 @@ def test_the_first_step_loss_is_the_hand_assembled_replay_objective(data, loss_f
     assert h["loss"] == pytest.approx(expected.item(), rel=1e-5)
 
 
+def test_the_objective_adds_the_expert_anchor_term_only_when_weighted() -> None:
+    # 3.85 as above, + 0.5 * 2.0 with λ_ED = 0.5; the default λ_ED = 0 leaves METHOD.md's sum
+    args = (torch.tensor(1.0), torch.tensor(2.0), torch.tensor(0.4), torch.tensor(3.0))
+    assert losses.lpl_objective(*args, loss_expert_der=torch.tensor(2.0)).item() == pytest.approx(3.85)
+    assert losses.lpl_objective(*args, loss_expert_der=torch.tensor(2.0),
+                                lambda_expert_der=0.5).item() == pytest.approx(4.85)
+
+
+def test_the_expert_anchor_term_starts_at_zero_and_holds_the_expert_states_to_the_starting_policy(data) -> None:
+    """λ_ED's term is KL(softmax(o_{r-1}) ‖ softmax(o_θ)) at the expert rows' target anchors:
+    0 on the first step (the policy is still π_{r-1}; the tiny planner has no dropout), positive
+    once it has moved, and a round weighting it heavily ends closer to π_{r-1} there than one
+    without it."""
+    lib, new, mem, exp = data
+    start = fx.tiny_model(lib)
+
+    def expert_kl(model) -> float:
+        ids = torch.from_numpy(exp.target_ids)
+        with torch.no_grad():
+            model.eval()
+            o0 = start(exp.features.to_torch(), ids.clamp(min=0))
+            o = model(exp.features.to_torch(), ids.clamp(min=0))
+        return float(losses.der_loss(o, o0, ids >= 0).mean())
+
+    cfg = dict(epochs=30, batch_size=64, lr=3e-3, min_lr=3e-3, expert_mix_ratio=1.0, use_memory=False)  # 1 step/epoch
+    anchored = lpl.train_round(fx.tiny_model(lib), new, None, None, exp, lpl.LPLConfig(lambda_expert_der=20.0, **cfg))
+    free = lpl.train_round(fx.tiny_model(lib), new, None, None, exp, lpl.LPLConfig(**cfg))
+    assert anchored.num_expert > 0
+    assert anchored.history[0]["loss_expert"] > 0  # every row in every step's batch
+    assert anchored.history[0]["loss_expert_der"] == pytest.approx(0.0, abs=1e-6)
+    assert any(h["loss_expert_der"] > 1e-4 for h in anchored.history[1:])
+    assert all(h["loss_expert_der"] == 0.0 for h in free.history)  # off: not computed
+    assert expert_kl(anchored.model) < 0.5 * expert_kl(free.model)
+
+
 # ----------------------------------------------------------------------------- determinism and h(x)
 
 
