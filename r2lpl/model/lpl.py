@@ -84,6 +84,9 @@ class LPLConfig:
         "λ_ED on E_{D_E^r} KL(softmax(o_{r-1}/ε_d) ‖ softmax(o_θ/ε_d)) at each expert sample's target "
         "anchors: the expert states keep the round's starting policy's response, as L_DER does for M_r, "
         "which is empty in round 1 (ours); 0: METHOD.md", ge=0.0)] = 0.0
+    ego_state_dropout: Annotated[Optional[float], configs.field(
+        "the planner's ego state dropout while a round trains (model.planner.PlannerConfig); None: the "
+        "checkpoint's own (the cpu base's 0.75, from pretraining)", ge=0.0, le=1.0)] = None
     holdout_fraction: Annotated[float, configs.field(
         "share of the round's scenarios kept out of D_r (held-out top-1); 0: none", ge=0.0, lt=1.0)] = 0.1
     diagnostics_samples: Annotated[int, configs.field(
@@ -272,11 +275,15 @@ def train_round(model: torch.nn.Module, new: samples_lib.SampleSet | None, memor
     if memory is not None and memory_response is not None and len(memory_response.anchor_ids) != memory.size:
         raise ValueError(f"stored response has {len(memory_response.anchor_ids)} rows for {memory.size} memory samples")
     deterministic, threads = torch.are_deterministic_algorithms_enabled(), torch.get_num_threads()
+    planner_cfg = model.cfg
     torch.use_deterministic_algorithms(True)
     torch.set_num_threads(cfg.torch_threads)
+    if cfg.ego_state_dropout is not None:  # the round's own; the checkpoint keeps the planner's
+        model.cfg = dataclasses.replace(planner_cfg, ego_state_dropout=cfg.ego_state_dropout)
     try:
         return _train(model, new, memory, memory_response, expert, cfg, on_progress)
     finally:
+        model.cfg = planner_cfg
         torch.use_deterministic_algorithms(deterministic)
         torch.set_num_threads(threads)
 

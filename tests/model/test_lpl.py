@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from r2lpl.model import losses, lpl
+from r2lpl.model import losses, lpl, planner
 from r2lpl.pipeline import config as config_lib
 
 import lpl_fixtures as fx
@@ -142,6 +142,25 @@ def test_the_expert_anchor_term_starts_at_zero_and_holds_the_expert_states_to_th
     assert any(h["loss_expert_der"] > 1e-4 for h in anchored.history[1:])
     assert all(h["loss_expert_der"] == 0.0 for h in free.history)  # off: not computed
     assert expert_kl(anchored.model) < 0.5 * expert_kl(free.model)
+
+
+def test_a_rounds_ego_state_dropout_replaces_the_planners_while_it_trains_only(data) -> None:
+    """lpl.ego_state_dropout = 0 on a planner pretrained with dropout 1 trains exactly as a planner
+    without dropout would (same weights), unlike leaving it unset; the planner keeps its own value."""
+    lib, new, mem, exp = data
+
+    def model(dropout: float):
+        torch.manual_seed(0)
+        cfg = dataclasses.replace(fx.tiny_planner_config(lib.size), ego_state_dropout=dropout)
+        return planner.AnchorPlanner(cfg, torch.from_numpy(lib.poses))
+
+    off = lpl.train_round(model(1.0), new, mem, None, exp, lpl.LPLConfig(ego_state_dropout=0.0, **FAST))
+    plain = lpl.train_round(model(0.0), new, mem, None, exp, lpl.LPLConfig(**FAST))
+    kept = lpl.train_round(model(1.0), new, mem, None, exp, lpl.LPLConfig(**FAST))
+    w_off, w_plain, w_kept = _weights(off.model), _weights(plain.model), _weights(kept.model)
+    assert all(torch.equal(w_off[k], w_plain[k]) for k in w_off)
+    assert not all(torch.equal(w_off[k], w_kept[k]) for k in w_off)
+    assert off.model.cfg.ego_state_dropout == 1.0
 
 
 # ----------------------------------------------------------------------------- determinism and h(x)
