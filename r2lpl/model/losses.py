@@ -35,16 +35,18 @@ TEACHER_TARGETS = typing.get_args(TeacherTarget)
 
 
 def loss_positives(target_scores: torch.Tensor, candidate_mask: torch.Tensor,
-                   positive_margin: float | None = None) -> torch.Tensor:
+                   positive_margin: float | torch.Tensor | None = None) -> torch.Tensor:
     """(B, C) bool, the positives P of L_AS: candidates with y > 0 and, with a margin,
     y >= y* - positive_margin (y* the sample's best score; METHOD.md §5.6: y > 0 holds for every
-    valid anchor, so without a margin nearly every retrieved anchor is a positive)."""
+    valid anchor, so without a margin nearly every retrieved anchor is a positive). A (B, 1)
+    tensor margin gives each row its own; inf in a row: every y > 0 of it."""
     mask = candidate_mask.bool()
     y = torch.where(mask, target_scores, torch.zeros((), dtype=target_scores.dtype))
     positive = mask & (y > 0)
     if positive_margin is not None:
         best = torch.where(positive, y, torch.full((), -torch.inf, dtype=y.dtype)).amax(dim=1, keepdim=True)
-        positive &= y >= best - float(positive_margin)
+        margin = positive_margin.to(y.dtype) if torch.is_tensor(positive_margin) else float(positive_margin)
+        positive &= y >= best - margin
     return positive
 
 
@@ -62,7 +64,7 @@ def positive_target(target_scores: torch.Tensor, positive: torch.Tensor, label_s
 
 
 def anchor_score_loss(logits: torch.Tensor, target_scores: torch.Tensor, candidate_mask: torch.Tensor,
-                      eps: float = 1.0, lambda_kl: float = 0.1, positive_margin: float | None = None,
+                      eps: float = 1.0, lambda_kl: float = 0.1, positive_margin: float | torch.Tensor | None = None,
                       teacher_target: str = "argmax", label_smoothing: float = 0.0
                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """L_AS of METHOD.md §3 per sample over its candidate subset.

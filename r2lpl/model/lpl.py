@@ -84,6 +84,9 @@ class LPLConfig:
         "λ_ED on E_{D_E^r} KL(softmax(o_{r-1}/ε_d) ‖ softmax(o_θ/ε_d)) at each expert sample's target "
         "anchors: the expert states keep the round's starting policy's response, as L_DER does for M_r, "
         "which is empty in round 1 (ours); 0: METHOD.md", ge=0.0)] = 0.0
+    expert_positives: Annotated[Literal["margin", "all"], configs.field(
+        "positives of the expert mix's L_AS: within positive_margin as every sample | every target, "
+        "as pretraining trains them (the preset's kernel over the nearest anchors; ours)")] = "margin"
     ego_state_dropout: Annotated[Optional[float], configs.field(
         "the planner's ego state dropout while a round trains (model.planner.PlannerConfig); None: the "
         "checkpoint's own (the cpu base's 0.75, from pretraining)", ge=0.0, le=1.0)] = None
@@ -396,8 +399,12 @@ def round_terms(model, rows: _Rows, main: np.ndarray, mem: np.ndarray, n: int, e
     y = losses.dense_candidate_targets(cand, ids, scores, k)  # (B, C)
     feats = rows.feats.take(idx)
     logits = model(feats, cand)  # (B, C)
+    margin = cfg.positive_margin
+    if margin is not None and cfg.expert_positives == "all" and e:
+        is_expert = torch.from_numpy((idx.numpy() >= n) & (idx.numpy() < n + e))[:, None]  # (B, 1)
+        margin = torch.where(is_expert, torch.inf, float(margin))
     loss_as, teacher = losses.anchor_score_loss(logits, y, torch.ones_like(cand, dtype=torch.bool),
-                                                cfg.eps, cfg.lambda_kl, cfg.positive_margin,
+                                                cfg.eps, cfg.lambda_kl, margin,
                                                 cfg.teacher_target, cfg.label_smoothing)
     valid = teacher >= 0
     b = len(main)

@@ -182,3 +182,12 @@ def test_a_positive_whose_target_share_underflows_adds_nothing_and_the_loss_stay
         torch.testing.assert_close(loss, without)
         (g,) = torch.autograd.grad(loss.sum(), logits)
         assert torch.isfinite(g).all()
+
+
+def test_a_per_row_margin_gives_each_row_its_own_positives() -> None:
+    y = torch.tensor([[0.9, 0.87, 0.5, 0.0], [0.9, 0.87, 0.5, 0.0]])
+    mask = torch.ones_like(y, dtype=torch.bool)
+    per_row = losses.loss_positives(y, mask, torch.tensor([[0.05], [float("inf")]]))
+    assert per_row.tolist() == [[True, True, False, False], [True, True, True, False]]
+    assert per_row[0].tolist() == losses.loss_positives(y[:1], mask[:1], 0.05)[0].tolist()
+    assert per_row[1].tolist() == losses.loss_positives(y[1:], mask[1:], None)[0].tolist()

@@ -163,6 +163,23 @@ def test_a_rounds_ego_state_dropout_replaces_the_planners_while_it_trains_only(d
     assert off.model.cfg.ego_state_dropout == 1.0
 
 
+def test_expert_positives_all_drops_the_margin_for_the_expert_mix_only(data) -> None:
+    """With expert_positives "all", step 1's expert term is the one without a margin and the new
+    samples' term the one with it (lr 0, every sample in the step)."""
+    lib, new, mem, exp = data
+
+    def first_step(**over) -> dict:
+        cfg = lpl.LPLConfig(epochs=1, batch_size=64, lr=0.0, min_lr=0.0, expert_mix_ratio=1.0, use_memory=False,
+                            teacher_target="soft", **over)
+        return lpl.train_round(fx.tiny_model(lib), new, None, None, exp, cfg).history[0]
+
+    both = first_step(positive_margin=0.05, expert_positives="all")
+    with_margin, without = first_step(positive_margin=0.05), first_step(positive_margin=None)
+    assert both["loss_expert"] == pytest.approx(without["loss_expert"], rel=1e-6)
+    assert both["loss_new"] == pytest.approx(with_margin["loss_new"], rel=1e-6)
+    assert with_margin["loss_expert"] != pytest.approx(without["loss_expert"], rel=1e-3)  # the margin matters here
+
+
 # ----------------------------------------------------------------------------- determinism and h(x)
 
 
