@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from r2lpl import configs
-from r2lpl.model import loop, losses
+from r2lpl.model import diagnostics, loop, losses
 from r2lpl.model import samples as samples_lib
 from r2lpl.model import schedule
 
@@ -304,7 +304,7 @@ class _Rows:
     num_expert: int
     num_memory: int
     new_source: str  # "new", or "expert" when the expert samples are D (expert-log SFT)
-    expert_response: torch.Tensor | None = None  # (e, T) o_{r-1} at the expert rows' target ids (λ_ED on)
+    expert_response: StoredResponse | None = None  # o_{r-1} at the expert rows' target anchors (λ_ED on)
 
     def source_of(self, g: np.ndarray) -> np.ndarray:
         """(R,) source names of global rows g."""
@@ -343,24 +343,6 @@ def _layout(new, memory, memory_response, expert, cfg) -> tuple[_Rows, np.ndarra
     return rows, expert_index, local
 
 
-@torch.no_grad()
-def starting_response(model: torch.nn.Module, rows: _Rows, batch: int = 256) -> torch.Tensor:
-    """(e, T) o_{r-1}: the round's starting policy's logits at each expert row's target anchors
-    (0 where padded), taken before the first step in eval mode, as `diagnostics.policy_response`
-    takes a memory sample's stored response."""
-    n, e = rows.num_new, rows.num_expert
-    ids = rows.target_ids[n:n + e]
-    out = torch.zeros(ids.shape)
-    was_training = model.training
-    model.eval()
-    for lo in range(0, e, batch):
-        hi = min(e, lo + batch)
-        z = model(rows.feats.take(torch.arange(n + lo, n + hi)), ids[lo:hi].clamp(min=0))  # (b, T)
-        out[lo:hi] = torch.where(ids[lo:hi] >= 0, z, torch.zeros((), dtype=z.dtype)).float()
-    model.train(was_training)
-    return out
-
-
 def _stored_logits(model, feats_mem, logits_mem: torch.Tensor, cand_mem: torch.Tensor,
                    resp_ids: torch.Tensor) -> torch.Tensor:
     """o_θ at the stored anchors (B, W): gathered from the L_AS forward where every stored id is
@@ -371,6 +353,16 @@ def _stored_logits(model, feats_mem, logits_mem: torch.Tensor, cand_mem: torch.T
     if bool((match.any(-1) | ~valid).all()):
         return logits_mem.gather(1, match.to(torch.int8).argmax(-1))
     return model(feats_mem, resp_ids.clamp(min=0))
+
+
+def _der_term(model, feats, logits: torch.Tensor, cand: torch.Tensor, resp_ids: torch.Tensor,
+              resp_values: torch.Tensor, eps_d: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(per row (B,), batch mean) of L_DER against a stored response (ids, values) for the rows
+    whose L_AS forward gave ``logits`` over ``cand``: the memory's, and λ_ED's expert rows."""
+    o = _stored_logits(model, feats, logits, cand, resp_ids)  # (B, W)
+    r_mask = resp_ids >= 0
+    der = losses.der_loss(o, resp_values, r_mask, eps_d)
+    return der, losses.mean_over_valid(der, r_mask.any(1))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -401,8 +393,7 @@ def round_terms(model, rows: _Rows, main: np.ndarray, mem: np.ndarray, n: int, e
     logits = model(feats, cand)  # (B, C)
     margin = cfg.positive_margin
     if margin is not None and cfg.expert_positives == "all" and e:
-        is_expert = torch.from_numpy((idx.numpy() >= n) & (idx.numpy() < n + e))[:, None]  # (B, 1)
-        margin = torch.where(is_expert, torch.inf, float(margin))
+        margin = torch.where(((idx >= n) & (idx < n + e))[:, None], torch.inf, float(margin))  # (B, 1)
     loss_as, teacher = losses.anchor_score_loss(logits, y, torch.ones_like(cand, dtype=torch.bool),
                                                 cfg.eps, cfg.lambda_kl, margin,
                                                 cfg.teacher_target, cfg.label_smoothing)
@@ -413,24 +404,19 @@ def round_terms(model, rows: _Rows, main: np.ndarray, mem: np.ndarray, n: int, e
     l_new = losses.mean_over_valid(loss_as[:b], valid[:b] & is_new)
     l_exp = losses.mean_over_valid(loss_as[:b], valid[:b] & ~is_new) if e else zero
     l_exp_der = zero
-    if rows.expert_response is not None and e:
-        sel = torch.from_numpy(np.flatnonzero(main >= n))  # the expert rows of the stream batch
-        if len(sel):
-            e_ids = ids[sel]
-            o = _stored_logits(model, feats.take(sel), logits[sel], cand[sel], e_ids)  # (Be, T)
-            e_mask = e_ids >= 0
-            ed = losses.der_loss(o, rows.expert_response[torch.from_numpy(main[sel.numpy()] - n)], e_mask, cfg.eps_d)
-            l_exp_der = losses.mean_over_valid(ed, e_mask.any(1))
+    sel = np.flatnonzero(main >= n)  # the expert rows of the stream batch
+    if rows.expert_response is not None and len(sel):
+        at = main[sel] - n
+        _, l_exp_der = _der_term(model, feats.take(torch.from_numpy(sel)), logits[sel], cand[sel],
+                                 torch.from_numpy(rows.expert_response.anchor_ids[at]),
+                                 torch.from_numpy(rows.expert_response.values[at]), cfg.eps_d)
     l_rep, l_der, der = zero, zero, None
     if len(mem):
         l_rep = losses.mean_over_valid(loss_as[b:], valid[b:])
         if cfg.der_on:
-            r_ids = rows.response_ids[torch.from_numpy(mem - n - e)]
-            r_val = rows.response_values[torch.from_numpy(mem - n - e)]
-            o = _stored_logits(model, feats.take(slice(b, None)), logits[b:], cand[b:], r_ids)  # (Bm, W)
-            r_mask = r_ids >= 0
-            der = losses.der_loss(o, r_val, r_mask, cfg.eps_d)
-            l_der = losses.mean_over_valid(der, r_mask.any(1))
+            at = torch.from_numpy(mem - n - e)
+            der, l_der = _der_term(model, feats.take(slice(b, None)), logits[b:], cand[b:],
+                                   rows.response_ids[at], rows.response_values[at], cfg.eps_d)
     return _BatchTerms(idx, mem, loss_as, der, l_new, l_rep, l_der, l_exp, l_exp_der)
 
 
@@ -440,8 +426,8 @@ def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progr
     gen = torch.Generator().manual_seed(cfg.seed)  # shuffles, memory draws, negatives
     rows, expert_index, local = _layout(new, memory, memory_response, expert, cfg)
     n, e, m = rows.num_new, rows.num_expert, rows.num_memory
-    if cfg.lambda_expert_der > 0 and e:
-        rows.expert_response = starting_response(model, rows)
+    if cfg.lambda_expert_der > 0 and e:  # o_{r-1} before the first step, as the memory stores its responses
+        rows.expert_response = StoredResponse(*diagnostics.policy_response(model, expert.take(expert_index)))
     has_pos = ((rows.target_ids >= 0) & (rows.target_scores > 0)).any(1).numpy()
     stream = np.flatnonzero(has_pos[:n + e])  # D_r ∪ D_E^r rows that carry a loss
     mem_rows = n + e + np.flatnonzero(has_pos[n + e:])  # memory rows that carry a loss
