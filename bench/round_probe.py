@@ -13,8 +13,13 @@ targets): --classes keeps the listed state classes; --failure-window N keeps a f
 failure reason only if its failure is <= N steps ahead (`mine.failure_window_steps` = N, for
 N below the run's) and drops frames left with no reason.
 
+--measure trains nothing: it takes the run's own π_R (round R's checkpoint) and its learner
+config, and prints the same figures for π_{R−1} before and π_R after, e.g. the pick-in-P and
+pick-score figures on a store written before the train stage recorded them.
+
 Last line: JSON with the trained sample count, steps, seconds and the round diagnostics
-(top-1 and pick distance before/after on expert, trained and held-out samples).
+(`diagnostics.PickFigures` before/after on expert, trained and held-out samples: top-1, pick
+in P, pick score / y*, pick distance).
 """
 
 from __future__ import annotations
@@ -59,16 +64,22 @@ def main() -> None:
                          "max_steps 1000)")
     ap.add_argument("--classes", default="near,recoverable,far")
     ap.add_argument("--failure-window", type=int, default=None, metavar="STEPS")
+    ap.add_argument("--measure", action="store_true", help="no training: measure the run's own round-R policy")
     args = ap.parse_args()
 
     fields: dict = {"epochs": 20, "max_steps": 1000}  # the cpu preset's round budget
     for kv in args.set:
         name, value = kv.split("=", 1)
         fields[name.removeprefix("lpl.")] = json.loads(value)
-    cfg = dataclasses.replace(lpl.LPLConfig(), **fields).for_round(args.round_)
-
     run_dir = args.store / args.run
     r_dir = run_dir / f"round={args.round_}"
+    if args.measure:
+        trained, _, trained_meta = checkpoint_lib.load_checkpoint(r_dir / "train/checkpoint.pt")
+        # the config round R trained with (already `for_round`: its seed is the diagnostics' seed)
+        fields = {**trained_meta["lpl_config"], **{k: v for k, v in fields.items() if k not in ("epochs", "max_steps")}}
+        cfg = dataclasses.replace(lpl.LPLConfig(), **fields)
+    else:
+        cfg = dataclasses.replace(lpl.LPLConfig(), **fields).for_round(args.round_)
     model, library, _ = checkpoint_lib.load_checkpoint(run_dir / f"round={args.round_ - 1}/train/checkpoint.pt")
     shards = sorted((r_dir / "retrieve").glob("samples-*.npz"))
     if not shards:
@@ -90,19 +101,24 @@ def main() -> None:
     sets = {"expert": expert, "train": new, "held_out": held_out}
     before = train_stage.evaluate_sets(model, sets, cfg)
     t0 = time.perf_counter()
-    result = lpl.train_round(model, new, None, None, expert, cfg)
+    steps = 0
+    if args.measure:
+        model = trained
+    else:
+        steps = lpl.train_round(model, new, None, None, expert, cfg).steps
     seconds = time.perf_counter() - t0
     after = train_stage.evaluate_sets(model, sets, cfg)
 
     args.out.mkdir(parents=True, exist_ok=True)
-    checkpoint_lib.save_checkpoint(args.out / "planner.pt", model, library,
-                                   {"stage": "round-probe", "round": args.round_, "lpl_config": dataclasses.asdict(cfg)})
-    row = {"run": args.run, "round": args.round_, "lpl": fields, "classes": args.classes.split(","),
-           "failure_window": args.failure_window, "num_trained": int(new.size), "steps": result.steps,
-           "train_s": round(seconds, 1)}
+    if not args.measure:
+        checkpoint_lib.save_checkpoint(args.out / "planner.pt", model, library, {
+            "stage": "round-probe", "round": args.round_, "lpl_config": dataclasses.asdict(cfg)})
+    row = {"run": args.run, "round": args.round_, "measure": args.measure, "lpl": fields,
+           "classes": args.classes.split(","), "failure_window": args.failure_window, "num_trained": int(new.size),
+           "steps": steps, "train_s": round(seconds, 1)}
     for name in sets:
-        row[f"{name}_top1"] = [before[name][0], after[name][0]]
-        row[f"{name}_pick_m"] = [before[name][1], after[name][1]]
+        for field in ("top1", "in_positives", "score_ratio", "pick_distance_m"):
+            row[f"{name}_{field}"] = [getattr(before[name], field), getattr(after[name], field)]
     (args.out / "probe.json").write_text(json.dumps(row, indent=1))
     print(json.dumps(row))
 

@@ -4,8 +4,11 @@ policy before and after training).
 
 - `policy_response`: the policy's logits over each sample's stored anchors — dark-experience
   replay's stored response u_x (METHOD.md §6), taken when a sample enters the memory;
-- `top1_and_pick_distance`: top-1 over all K anchors against the sample's best-scored anchors
-  (tie-aware), and how far the picked anchor lies from the logged expert future;
+- `pick_figures`: what the argmax over all K anchors is worth on a sample set: top-1 against
+  the best-scored anchors (tie-aware), whether it is one of L_AS's positives (within the margin
+  of y*: under a soft target over P, a pick anywhere in P is what the loss asks for, so top-1
+  alone can fall while the loss is met), its score relative to y*, and how far it lies from the
+  logged expert future;
 - `mean_target_entropy`, `mean_response_entropy`: how flat q^Y (METHOD.md §3) and the DER
   targets softmax(u_x / ε_d) are (log |P| nats: uniform);
 - `held_out_scenarios`: a deterministic share of a round's scenarios kept out of its training,
@@ -14,6 +17,7 @@ policy before and after training).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 
 import numpy as np
@@ -50,34 +54,47 @@ def policy_response(model: torch.nn.Module, sample_set: samples_lib.SampleSet, b
     return ids, out
 
 
-@torch.no_grad()
-def top1_and_pick_distance(model: torch.nn.Module, sample_set: samples_lib.SampleSet, batch: int = EVAL_BATCH
-                           ) -> tuple[float | None, float | None]:
-    """(top-1, mean pick distance [m]) over the samples with a positive; (None, None) without one.
+@dataclasses.dataclass(frozen=True)
+class PickFigures:
+    """The policy's argmax over all K anchors on the samples with a positive (all None without one)."""
 
-    top-1: the argmax over all K anchors carries the sample's best score y* (any of tied best
-    anchors counts, so a tie broken the other way is no miss); pick distance: the mean over the
-    20 poses of the position distance between the argmax anchor and the logged expert future
-    (both in the ego frame, `SampleSet.expert_future`)."""
+    top1: float | None = None  # share whose pick carries y* (any of tied best anchors counts)
+    in_positives: float | None = None  # share whose pick is in P (`losses.loss_positives`, the margin)
+    score_ratio: float | None = None  # mean y(pick) / y*; 0 where the pick is not a stored candidate
+    pick_distance_m: float | None = None  # mean over the 20 poses of |pick - expert future| [m]
+
+
+@torch.no_grad()
+def pick_figures(model: torch.nn.Module, sample_set: samples_lib.SampleSet, positive_margin: float | None,
+                 batch: int = EVAL_BATCH) -> PickFigures:
+    """`PickFigures` of ``model`` on ``sample_set``: the argmax over all K anchors against the
+    sample's stored candidates and scores (P as L_AS takes it with ``positive_margin``), and its
+    distance from the logged expert future (both in the ego frame, `SampleSet.expert_future`)."""
     sample_set = sample_set.take(sample_set.has_positive)
     if sample_set.size == 0:
-        return None, None
+        return PickFigures()
     was_training = model.training
     model.eval()
     feats = sample_set.features.to_torch()
     ids = np.asarray(sample_set.target_ids, np.int64)
-    y = np.where(ids >= 0, sample_set.target_scores, -np.inf)
-    best = y.max(1)
+    valid = ids >= 0
+    y = np.where(valid, sample_set.target_scores, 0.0).astype(np.float64)
+    positive = losses.loss_positives(torch.from_numpy(y), torch.from_numpy(valid), positive_margin).numpy()
+    best = np.where(positive, y, -np.inf).max(1)  # y* (> 0: every row has a positive)
     poses = model.anchor_poses.detach().double().numpy()  # (K, 20, 3)
-    hits, dist = np.zeros(sample_set.size, bool), np.zeros(sample_set.size)
+    hits, in_p = np.zeros(sample_set.size, bool), np.zeros(sample_set.size, bool)
+    ratio, dist = np.zeros(sample_set.size), np.zeros(sample_set.size)
     for idx in _batches(sample_set.size, batch):
         pick = model(feats.take(idx)).argmax(dim=1).numpy()  # (B,) over all K
         i = idx.numpy()
-        hits[i] = ((ids[i] == pick[:, None]) & (y[i] >= best[i, None])).any(1)
+        is_pick = valid[i] & (ids[i] == pick[:, None])  # (B, C) the stored candidate the pick is, if any
+        hits[i] = (is_pick & (y[i] >= best[i, None])).any(1)
+        in_p[i] = (is_pick & positive[i]).any(1)
+        ratio[i] = np.where(is_pick, y[i], 0.0).max(1) / best[i]
         d = poses[pick, :, :2] - sample_set.expert_future[i, :, :2]
         dist[i] = np.linalg.norm(d, axis=-1).mean(-1)
     model.train(was_training)
-    return float(hits.mean()), float(dist.mean())
+    return PickFigures(float(hits.mean()), float(in_p.mean()), float(ratio.mean()), float(dist.mean()))
 
 
 def mean_target_entropy(sample_set: samples_lib.SampleSet, positive_margin: float | None

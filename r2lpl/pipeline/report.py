@@ -130,10 +130,14 @@ def memory_by_source(cat, run: str) -> list[dict]:
 
 
 def round_diagnostics_rows(cat, run: str) -> list[dict]:
-    """The run's rows of the ``round_diagnostics`` view, shares and top-1 in percent."""
-    pct = ("teacher_top1_share", "teacher_top10_share", "expert_top1_before", "expert_top1_after",
-           "train_top1_before", "train_top1_after", "held_out_top1_before", "held_out_top1_after")
-    return rows(cat, "SELECT round, kept_targets, distinct_teachers, " + ", ".join(f"100 * {c} AS {c}" for c in pct)
+    """The run's rows of the ``round_diagnostics`` view, shares and top-1 in percent (a column a
+    store written before it existed lacks reads NULL)."""
+    pct = ("teacher_top1_share", "teacher_top10_share",
+           *(f"{name}_{figure}_{when}" for name in ("expert", "train", "held_out")
+             for figure in ("top1", "pick_in_p", "pick_score") for when in ("before", "after")))
+    present = set(cat.query("SELECT * FROM round_diagnostics LIMIT 0").column_names)
+    return rows(cat, "SELECT round, kept_targets, distinct_teachers, "
+                + ", ".join(f"{f'100 * {c}' if c in present else 'NULL'} AS {c}" for c in pct)
                 + ", q_y_entropy, median_positives, der_target_entropy, stored_response_entropy, "
                 "expert_pick_distance_m_before, expert_pick_distance_m_after, kept_near, kept_recoverable, kept_far, "
                 "discarded_no_valid_anchor, discarded_low_best_score, discarded_class_not_retrieved, held_out_scenarios "

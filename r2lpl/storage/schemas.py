@@ -269,6 +269,12 @@ TRAIN_DIAGNOSTICS = _schema("train_diagnostics", "One row per round r's training
     *_before_after("expert_pick_distance_m", "Mean distance of the argmax anchor from the expert future", " [m]"),
     *_before_after("train_top1", "Top-1 on the retrieved frames trained on"),
     *_before_after("held_out_top1", "Top-1 on the retrieved frames of the held-out scenarios"),
+    *[f for name, where in (("expert", "expert-state samples"), ("train", "the retrieved frames trained on"),
+                            ("held_out", "the held-out scenarios' retrieved frames"))
+      for f in (*_before_after(f"{name}_pick_in_p", f"Share of {where} whose argmax over all K is a positive "
+                               "of L_AS (within lpl.positive_margin of y*)"),
+                *_before_after(f"{name}_pick_score", f"Mean y(argmax) / y* on {where} (0: the argmax is not a "
+                               "stored candidate)"))],
 ])
 
 BACKWARD_TRANSFER = _schema(

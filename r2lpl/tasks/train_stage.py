@@ -189,15 +189,13 @@ def _diagnostic_subset(sample_set, cfg):
     return sample_set.take(np.sort(pool[pick]))
 
 
-def evaluate_sets(model, sets: Mapping, cfg) -> dict[str, tuple]:
-    """name -> (top-1, pick distance [m]) of the policy on each sample set (None: no set)."""
+def evaluate_sets(model, sets: Mapping, cfg) -> dict:
+    """name -> `diagnostics.PickFigures` of the policy on each sample set (all None: no set)."""
     from r2lpl.model import diagnostics
 
-    out = {}
-    for name, sample_set in sets.items():
-        sub = _diagnostic_subset(sample_set, cfg)
-        out[name] = diagnostics.top1_and_pick_distance(model, sub) if sub is not None else (None, None)
-    return out
+    return {name: (diagnostics.pick_figures(model, sub, cfg.positive_margin) if sub is not None
+                   else diagnostics.PickFigures())
+            for name, sub in ((n, _diagnostic_subset(s, cfg)) for n, s in sets.items())}
 
 
 def diagnostics_row(before: Mapping, after: Mapping, round_new, new, held_out, memory_response, cfg) -> dict:
@@ -215,12 +213,14 @@ def diagnostics_row(before: Mapping, after: Mapping, round_new, new, held_out, m
            "q_y_entropy": entropy, "median_positives": positives, "der_target_entropy": der_h,
            "positive_margin": cfg.positive_margin, "teacher_target": cfg.teacher_target,
            "der_target": cfg.der_target}
-    for name, prefix in (("expert", "expert"), ("train", "train"), ("held_out", "held_out")):
+    for name in ("expert", "train", "held_out"):
         for when, figures in (("before", before), ("after", after)):
-            top1, dist = figures.get(name, (None, None))
-            row[f"{prefix}_top1_{when}"] = top1
+            f = figures.get(name, diagnostics.PickFigures())
+            row[f"{name}_top1_{when}"] = f.top1
+            row[f"{name}_pick_in_p_{when}"] = f.in_positives
+            row[f"{name}_pick_score_{when}"] = f.score_ratio
             if name == "expert":
-                row[f"{prefix}_pick_distance_m_{when}"] = dist
+                row[f"{name}_pick_distance_m_{when}"] = f.pick_distance_m
     return row
 
 

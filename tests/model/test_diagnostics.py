@@ -46,10 +46,10 @@ def test_top1_counts_any_tied_best_anchor_and_pick_distance_is_to_the_expert_fut
     s = dataclasses.replace(s, target_ids=ids, target_scores=scores, expert_future=future)
     table = torch.zeros(3, lib.size)
     table[0, 5] = table[1, 6] = table[2, 7] = 5.0  # picks: 5 (best), 6 (tied best), 7 (worse)
-    top1, dist = diagnostics.top1_and_pick_distance(_FixedPolicy(table, lib.poses), s)
-    assert top1 == pytest.approx(2 / 3)
+    f = diagnostics.pick_figures(_FixedPolicy(table, lib.poses), s, positive_margin=0.05)
+    assert f.top1 == pytest.approx(2 / 3)
     expected = np.mean([np.linalg.norm(lib.poses[a, :, :2] - lib.poses[5, :, :2], axis=-1).mean() for a in (5, 6, 7)])
-    assert dist == pytest.approx(expected, rel=1e-5)
+    assert f.pick_distance_m == pytest.approx(expected, rel=1e-5)
     got_ids, logits = diagnostics.policy_response(_FixedPolicy(table, lib.poses), s)
     assert got_ids.tolist() == ids.tolist()
     np.testing.assert_allclose(logits[:, :3], table.numpy()[:, [5, 6, 7]])
@@ -57,6 +57,27 @@ def test_top1_counts_any_tied_best_anchor_and_pick_distance_is_to_the_expert_fut
     # the stored response, replayed against the same policy, costs nothing
     z = torch.from_numpy(logits).double()
     assert losses.der_loss(z, z, torch.from_numpy(got_ids >= 0)).abs().max().item() < 1e-12
+
+
+def test_pick_in_positives_counts_any_pick_within_the_margin_and_score_ratio_is_y_over_y_star() -> None:
+    lib = fx.tiny_library()
+    s = _indexed(fx.random_samples(4, lib, 2))
+    ids = np.full((4, 5), -1, np.int64)
+    ids[:, :3] = [3, 4, 8]
+    scores = np.zeros((4, 5), np.float32)
+    scores[:, :3] = [0.8, 0.7, 0.2]  # P with margin 0.15: {3, 4}; without a margin: {3, 4, 8}
+    s = dataclasses.replace(s, target_ids=ids, target_scores=scores)
+    table = torch.zeros(4, lib.size)
+    table[0, 3] = table[1, 4] = table[2, 8] = table[3, 9] = 5.0  # best, in P, below the margin, not stored
+    policy = _FixedPolicy(table, lib.poses)
+    f = diagnostics.pick_figures(policy, s, positive_margin=0.15)
+    assert f.top1 == pytest.approx(1 / 4)
+    assert f.in_positives == pytest.approx(2 / 4)
+    assert f.score_ratio == pytest.approx((1.0 + 0.7 / 0.8 + 0.2 / 0.8 + 0.0) / 4)
+    assert diagnostics.pick_figures(policy, s, positive_margin=None).in_positives == pytest.approx(3 / 4)
+    # a set without a positive gives no figures
+    empty = dataclasses.replace(s, target_scores=np.zeros_like(scores))
+    assert diagnostics.pick_figures(policy, empty, positive_margin=0.15) == diagnostics.PickFigures()
 
 
 def test_entropies_are_log_of_the_tied_dimensions() -> None:

@@ -215,9 +215,10 @@ def test_the_train_stage_holds_out_scenarios_and_writes_the_diagnostics_and_the_
     d = diag[0]
     assert (d["num_new"], d["num_trained"], d["num_held_out"]) == (9, 9 - held.sum(), held.sum())
     assert d["held_out_scenarios"] == len(set(new.scenario_id[held].tolist())) and d["teacher_target"] == "soft" and d["der_target"] == "logits"
-    for k in ("expert_top1_before", "expert_top1_after", "train_top1_before", "train_top1_after",
-              "held_out_top1_before", "held_out_top1_after"):
-        assert 0.0 <= d[k] <= 1.0, k
+    for name in ("expert", "train", "held_out"):
+        for when in ("before", "after"):
+            top1, in_p, score = (d[f"{name}_{f}_{when}"] for f in ("top1", "pick_in_p", "pick_score"))
+            assert 0.0 <= top1 <= in_p <= 1.0 and 0.0 <= score <= 1.0, (name, when)  # top-1 picks are in P
     assert d["der_target_entropy"] is None and d["stored_response_entropy"] > 0.0  # round 1: no memory yet
     # a held-out sample is never trained on
     losses = pq.read_table(st.abspath(t1.file("/sample_losses.parquet").rel_path)).to_pylist()
