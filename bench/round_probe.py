@@ -2,8 +2,9 @@
 
 Reads round R of a finished run in a store (its retrieved samples and targets, π_{R−1}'s
 checkpoint, the run's expert samples: the files the train stage read), applies `--set
-lpl.field=value` changes and the frame filters below, runs `lpl.train_round` exactly as the
-train stage does (the round's seed, held-out scenarios and diagnostic samples), and writes the
+lpl.field=value` changes to the learner config round R ran with (its checkpoint's; the cpu
+preset's where round R is not trained yet) and the frame filters below, runs `lpl.train_round`
+exactly as the train stage does (the round's seed, held-out scenarios and diagnostic samples), and writes the
 new checkpoint to --out. Memory replay is not re-run: use it on round 1 (empty memory), or read
 its figures as the update without replay. Closed-loop scores come from `r2lpl evaluate
 --planner checkpoint:OUT/planner.pt` on a split the run never saw.
@@ -34,6 +35,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from r2lpl.model import checkpoint as checkpoint_lib, diagnostics, lpl, samples as samples_lib
+from r2lpl.pipeline import config as config_lib
 from r2lpl.tasks import train_stage
 
 
@@ -60,26 +62,31 @@ def main() -> None:
     ap.add_argument("--round", type=int, default=1, dest="round_")
     ap.add_argument("--out", type=pathlib.Path, required=True, help="folder for planner.pt and probe.json")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
-                    help="an lpl field, e.g. expert_mix_ratio=1.0 (on top of the cpu preset's epochs 20, "
-                         "max_steps 1000)")
+                    help="an lpl field, e.g. max_steps=250, on top of the learner config round R ran with "
+                         "(its checkpoint's; the cpu preset's where round R is not trained yet)")
     ap.add_argument("--classes", default="near,recoverable,far")
     ap.add_argument("--failure-window", type=int, default=None, metavar="STEPS")
     ap.add_argument("--measure", action="store_true", help="no training: measure the run's own round-R policy")
     args = ap.parse_args()
 
-    fields: dict = {"epochs": 20, "max_steps": 1000}  # the cpu preset's round budget
-    for kv in args.set:
-        name, value = kv.split("=", 1)
-        fields[name.removeprefix("lpl.")] = json.loads(value)
     run_dir = args.store / args.run
     r_dir = run_dir / f"round={args.round_}"
-    if args.measure:
-        trained, _, trained_meta = checkpoint_lib.load_checkpoint(r_dir / "train/checkpoint.pt")
-        # the config round R trained with (already `for_round`: its seed is the diagnostics' seed)
-        fields = {**trained_meta["lpl_config"], **{k: v for k, v in fields.items() if k not in ("epochs", "max_steps")}}
-        cfg = dataclasses.replace(lpl.LPLConfig(), **fields)
-    else:
-        cfg = dataclasses.replace(lpl.LPLConfig(), **fields).for_round(args.round_)
+    trained_path = r_dir / "train/checkpoint.pt"
+    trained = None
+    if trained_path.is_file():  # the learner config round R ran with (stored `for_round`: seed + R)
+        trained, _, trained_meta = checkpoint_lib.load_checkpoint(trained_path)
+        base = {**trained_meta["lpl_config"]}
+        base["seed"] -= args.round_
+    elif args.measure:
+        raise SystemExit(f"{trained_path}: no such file (--measure needs round {args.round_} trained)")
+    else:  # not trained yet: the cpu preset's learner
+        base = dataclasses.asdict(config_lib.load_config(preset="cpu").lpl)
+    changes = {}
+    for kv in args.set:
+        name, value = kv.split("=", 1)
+        changes[name.removeprefix("lpl.")] = json.loads(value)
+    cfg = dataclasses.replace(lpl.LPLConfig(**base), **changes).for_round(args.round_)
+    fields = {"from": "round checkpoint" if trained is not None else "cpu preset", **changes}
     model, library, _ = checkpoint_lib.load_checkpoint(run_dir / f"round={args.round_ - 1}/train/checkpoint.pt")
     shards = sorted((r_dir / "retrieve").glob("samples-*.npz"))
     if not shards:
