@@ -175,3 +175,30 @@ def test_expert_log_sft_fine_tunes_on_the_expert_states_of_the_rounds_own_set(pr
     assert again["memory"] is None and again["statuses"]["train"] == "completed"
     _, _, meta = checkpoint_lib.load_checkpoint(tmp_path / "sft" / "round=2" / "train" / "checkpoint.pt")
     assert meta["parent"] == "sft/round=1/train/checkpoint.pt"
+
+
+def test_round_probe_measure_reproduces_the_train_stage_diagnostics(two_rounds, tmp_path) -> None:
+    """`bench/round_probe.py --measure` on round 1 of a finished run gives the figures the train
+    stage stored for it (the same learner config, diagnostic samples and policies)."""
+    import json
+    import pathlib
+    import subprocess
+    import sys
+
+    import pyarrow.parquet as pq
+
+    root, _ = two_rounds
+    repo = pathlib.Path(__file__).resolve().parents[2]
+    done = subprocess.run([sys.executable, str(repo / "bench" / "round_probe.py"), "--store", str(root), "--run", RUN,
+                           "--round", "1", "--measure", "--out", str(tmp_path / "probe")],
+                          capture_output=True, text=True, cwd=repo, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    probe = json.loads(done.stdout.strip().splitlines()[-1])
+    stored = pq.read_table(root / RUN / "round=1" / "train" / "train_diagnostics.parquet").to_pylist()[0]
+    for name in ("expert", "train", "held_out"):
+        for figure, column in (("top1", "top1"), ("in_positives", "pick_in_p"), ("score_ratio", "pick_score")):
+            assert probe[f"{name}_{figure}"] == [stored[f"{name}_{column}_before"], stored[f"{name}_{column}_after"]], (
+                name, figure)
+    assert probe["expert_pick_distance_m"] == [stored["expert_pick_distance_m_before"],
+                                               stored["expert_pick_distance_m_after"]]
+    assert probe["steps"] == 0 and not (tmp_path / "probe" / "planner.pt").exists()
