@@ -241,12 +241,17 @@ def progress(total: int, unit: str = "items", label: str | None = None) -> Progr
 
 
 def resolve_all(futures: Sequence, labels: Sequence[str], what: str) -> list:
-    """Every future's result, in order; if any failed, one error naming each failed one."""
+    """Every future's result, in order; if any failed, one error naming each failed one.
+
+    Only failures of the work (an ``Exception``) are collected: an interrupt of the waiting
+    process itself (Ctrl-C, SIGTERM as SystemExit or Prefect's TerminationSignal) propagates
+    at once, so a plain ``kill`` stops the run instead of reading as a failed shard after
+    the others finish."""
     results, failed, stages = [], [], []
     for fut, label in zip(futures, labels, strict=True):
         try:
             results.append(fut.result())
-        except BaseException as e:  # noqa: BLE001 — collected, re-raised below as one error
+        except Exception as e:  # noqa: BLE001 — collected, re-raised below as one error
             failed.append(f"{label} ({type(e).__name__}: {e})")
             stages.append(failed_stage(e))
     if failed:

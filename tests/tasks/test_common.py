@@ -110,3 +110,27 @@ def test_progress_logs_nothing_between_lines() -> None:
     for _ in range(200_000):
         p.advance()
     assert log.lines == []
+
+
+class _Future:
+    def __init__(self, value=None, error: BaseException | None = None) -> None:
+        self.value, self.error, self.asked = value, error, False
+
+    def result(self):
+        self.asked = True
+        if self.error is not None:
+            raise self.error
+        return self.value
+
+
+def test_resolve_all_names_every_failed_shard_but_an_interrupt_stops_it_at_once() -> None:
+    futures = [_Future(1), _Future(error=ValueError("bad record")), _Future(3), _Future(error=OSError("disk"))]
+    with pytest.raises(RuntimeError, match=r"2 of 4 shards failed: b \(ValueError: bad record\); d \(OSError: disk\)"):
+        common.resolve_all(futures, ["a", "b", "c", "d"], "shards")
+    assert common.resolve_all([_Future(1), _Future(2)], ["a", "b"], "shards") == [1, 2]
+    # SIGTERM in the waiting process (SystemExit from its handler) is not a shard's failure
+    for interrupt in (SystemExit(143), KeyboardInterrupt()):
+        later = _Future(2)
+        with pytest.raises(type(interrupt)):
+            common.resolve_all([_Future(error=interrupt), later], ["a", "b"], "shards")
+        assert not later.asked  # it does not wait for the other shards first
