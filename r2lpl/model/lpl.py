@@ -84,6 +84,10 @@ class LPLConfig:
         "λ_ED on E_{D_E^r} KL(softmax(o_{r-1}/ε_d) ‖ softmax(o_θ/ε_d)) at each expert sample's target "
         "anchors: the expert states keep the round's starting policy's response, as L_DER does for M_r, "
         "which is empty in round 1 (ours); 0: METHOD.md", ge=0.0)] = 0.0
+    expert_der_reference: Annotated[Literal["round_start", "base"], configs.field(
+        "o of λ_ED's term: the round's starting policy π_{r-1} | the run's base π_0, so the expert states "
+        "are held to the base in every round instead of to a policy that drifted in the rounds before "
+        "(ours; the train stage loads π_0)")] = "round_start"
     expert_positives: Annotated[Literal["margin", "all"], configs.field(
         "positives of the expert mix's L_AS: within positive_margin as every sample | every target, "
         "as pretraining trains them (the preset's kernel over the nearest anchors; ours)")] = "margin"
@@ -259,12 +263,15 @@ def expert_subsample(expert: samples_lib.SampleSet, num_new: int, cfg: LPLConfig
 
 def train_round(model: torch.nn.Module, new: samples_lib.SampleSet | None, memory: samples_lib.SampleSet | None,
                 memory_response: StoredResponse | None, expert: samples_lib.SampleSet | None, cfg: LPLConfig,
-                on_progress: Callable[[dict], None] | None = None) -> RoundTrainResult:
+                on_progress: Callable[[dict], None] | None = None,
+                expert_reference: torch.nn.Module | None = None) -> RoundTrainResult:
     """Train ``model`` (an AnchorPlanner, in place) for one round; returns it with the figures.
 
     new = D_r; memory = M_r with memory_response = u_x per memory row (default: its targets);
     expert = the expert-state samples D_E^r is drawn from. Samples without a positive target
-    carry no loss and are never drawn. on_progress(info) after every step.
+    carry no loss and are never drawn. on_progress(info) after every step. expert_reference: the
+    policy whose logits λ_ED's term holds the expert states to (None: ``model`` before its first
+    step, π_{r-1}; the train stage passes π_0 for ``expert_der_reference = base``).
     """
     if cfg.expert_only:
         if expert is None or not expert.size:
@@ -284,7 +291,7 @@ def train_round(model: torch.nn.Module, new: samples_lib.SampleSet | None, memor
     if cfg.ego_state_dropout is not None:  # the round's own; the checkpoint keeps the planner's
         model.cfg = dataclasses.replace(planner_cfg, ego_state_dropout=cfg.ego_state_dropout)
     try:
-        return _train(model, new, memory, memory_response, expert, cfg, on_progress)
+        return _train(model, new, memory, memory_response, expert, cfg, on_progress, expert_reference)
     finally:
         model.cfg = planner_cfg
         torch.use_deterministic_algorithms(deterministic)
@@ -420,14 +427,16 @@ def round_terms(model, rows: _Rows, main: np.ndarray, mem: np.ndarray, n: int, e
     return _BatchTerms(idx, mem, loss_as, der, l_new, l_rep, l_der, l_exp, l_exp_der)
 
 
-def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progress) -> RoundTrainResult:
+def _train(model, new, memory, memory_response, expert, cfg: LPLConfig, on_progress,
+           expert_reference=None) -> RoundTrainResult:
     t_start = time.perf_counter()
     torch.manual_seed(cfg.seed)  # dropout, if any
     gen = torch.Generator().manual_seed(cfg.seed)  # shuffles, memory draws, negatives
     rows, expert_index, local = _layout(new, memory, memory_response, expert, cfg)
     n, e, m = rows.num_new, rows.num_expert, rows.num_memory
-    if cfg.lambda_expert_der > 0 and e:  # o_{r-1} before the first step, as the memory stores its responses
-        rows.expert_response = StoredResponse(*diagnostics.policy_response(model, expert.take(expert_index)))
+    if cfg.lambda_expert_der > 0 and e:  # o_{r-1} (or π_0's) before the first step, as the memory stores its responses
+        reference = model if expert_reference is None else expert_reference
+        rows.expert_response = StoredResponse(*diagnostics.policy_response(reference, expert.take(expert_index)))
     has_pos = ((rows.target_ids >= 0) & (rows.target_scores > 0)).any(1).numpy()
     stream = np.flatnonzero(has_pos[:n + e])  # D_r ∪ D_E^r rows that carry a loss
     mem_rows = n + e + np.flatnonzero(has_pos[n + e:])  # memory rows that carry a loss

@@ -187,6 +187,7 @@ class RoundInputs(pydantic.BaseModel):
     memory: Optional[common.StageResult]
     expert: Optional[common.ArtifactRef]  # the pretraining samples (the expert mix's D_E)
     anchors: Optional[common.ArtifactRef] = None  # the run's anchor library
+    base: Optional[common.ArtifactRef] = None  # pi_0's checkpoint (round 0's train)
 
 
 class RoundRef(pydantic.BaseModel):
@@ -236,8 +237,10 @@ def round_inputs_task(root: str, run: str, round_: int) -> Optional[RoundInputs]
     samples = find_stage(root, run, BASE_ROUND, "samples")
     expert = next((f for f in (samples.files if samples else ()) if f.rel_path.endswith("samples-train.npz")), None)
     anchors = find_stage(root, run, BASE_ROUND, "anchors")
+    base = trained if prev == BASE_ROUND else find_stage(root, run, BASE_ROUND, "train")
     return RoundInputs(round=round_, checkpoint=trained.file("/checkpoint.pt"), memory=memory, expert=expert,
-                       anchors=anchors.file("/anchors.npz") if anchors else None)
+                       anchors=anchors.file("/anchors.npz") if anchors else None,
+                       base=base.file("/checkpoint.pt") if base else None)
 
 
 def _policy(root: str, checkpoint: common.ArtifactRef) -> str:
@@ -315,7 +318,8 @@ def rocl_round_stages(root: str, run: str, round_: int, cfg: config_lib.RunConfi
     samples = [f for t in targets for f in t.files if f.rel_path.endswith(".npz")]
     expert = (pretrain_tasks.set_samples_task(root, run, round_, scen, inputs.anchors, cfg.pretrain)
               if cfg.lpl.expert_only else inputs.expert)
-    trained = train_tasks.train_task(root, run, round_, inputs.checkpoint, samples, inputs.memory, expert, cfg.lpl)
+    trained = train_tasks.train_task(root, run, round_, inputs.checkpoint, samples, inputs.memory, expert, cfg.lpl,
+                                     base=inputs.base)
     # 5. memory update: M_{r+1} from M_r and D_r by priority, bucket-balanced
     if not cfg.lpl.expert_only:
         memory = memory_tasks.memory_update_task(root, run, round_, inputs.memory, targets, trained, cfg.memory)

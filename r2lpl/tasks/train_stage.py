@@ -68,13 +68,14 @@ def sample_losses_table(result, new_ids: Sequence[str], memory_ids: Sequence[str
 
 def train_policy(root: str, run: str, round_: int, checkpoint: common.ArtifactRef,
                  targets: Sequence[common.ArtifactRef], memory, expert: common.ArtifactRef | None,
-                 cfg: "lpl.LPLConfig") -> common.StageResult:
+                 cfg: "lpl.LPLConfig", base: common.ArtifactRef | None = None) -> common.StageResult:
     """The resumable ``train`` stage of round ``round_`` (see the module docstring).
 
     checkpoint: π_{r-1}; targets: the round's sample files (.npz, model.samples); memory: the
     previous `memory_stage.memory_update_task` result (or its two refs), None in round 1 or without
     memory; expert: an expert-state sample file, None for no expert mix; cfg: the run config's
-    ``lpl`` section (round r trains with `LPLConfig.for_round`).
+    ``lpl`` section (round r trains with `LPLConfig.for_round`); base: π_0's checkpoint, read
+    only where λ_ED holds the expert states to the base (`expert_der_reference = base`, round > 1).
     """
     from r2lpl.model import checkpoint as checkpoint_lib
     from r2lpl.model import lpl
@@ -85,6 +86,8 @@ def train_policy(root: str, run: str, round_: int, checkpoint: common.ArtifactRe
     memory_files = list(memory_stage.memory_refs(memory)) if memory is not None else []
     inputs = [checkpoint.sha256, *(t.sha256 for t in targets), *(f.sha256 for f in memory_files),
               *([expert.sha256] if expert is not None else [])]
+    reference = _expert_reference(cfg, checkpoint, base)
+    inputs += [reference.sha256] if reference is not None else []
 
     def compute(key: str) -> list[common.ArtifactRef]:
         model, library, meta = checkpoint_lib.load_checkpoint(st.abspath(checkpoint.rel_path))
@@ -115,7 +118,10 @@ def train_policy(root: str, run: str, round_: int, checkpoint: common.ArtifactRe
             steps.total = info["total_steps"]
             steps.update(info["step"], f"loss {info['loss']:.4f}")
 
-        result = lpl.train_round(model, new, mem_samples, response, expert_set, cfg, on_progress=on_step)
+        reference_model = (None if reference is None else
+                           checkpoint_lib.load_checkpoint(st.abspath(reference.rel_path), library)[0])
+        result = lpl.train_round(model, new, mem_samples, response, expert_set, cfg, on_progress=on_step,
+                                 expert_reference=reference_model)
         summary = result.summary()
         common.logger().info("train round %d: %d steps, %.1f epochs, %.0f samples/s, final loss %.4f", round_,
                              result.steps, result.epochs, result.samples_per_s, summary["final_loss"] or float("nan"))
@@ -261,9 +267,21 @@ def samples_of(results: Sequence[common.StageResult]) -> list[common.ArtifactRef
 @task(name="lpl-train", cache_policy=NO_CACHE)
 def train_task(root: str, run: str, round_: int, checkpoint: common.ArtifactRef,
                targets: list[common.ArtifactRef], memory: "common.StageResult | None",
-               expert: common.ArtifactRef | None, cfg: "lpl.LPLConfig") -> common.StageResult:
+               expert: common.ArtifactRef | None, cfg: "lpl.LPLConfig",
+               base: common.ArtifactRef | None = None) -> common.StageResult:
     """METHOD.md §6 training of round ``round_`` → train/checkpoint.pt + train/sample_losses.parquet."""
-    return train_policy(root, run, round_, checkpoint, targets, memory, expert, cfg)
+    return train_policy(root, run, round_, checkpoint, targets, memory, expert, cfg, base)
+
+
+def _expert_reference(cfg: "lpl.LPLConfig", checkpoint: common.ArtifactRef,
+                      base: common.ArtifactRef | None) -> common.ArtifactRef | None:
+    """π_0's checkpoint where λ_ED holds the expert states to the base and the round does not start
+    from it (None: λ_ED's reference is the round's starting policy, as in round 1)."""
+    if cfg.lambda_expert_der <= 0 or cfg.expert_der_reference != "base" or cfg.expert_only:
+        return None
+    if base is None:
+        raise ValueError("lpl.expert_der_reference = base: the train stage was given no base checkpoint (π_0)")
+    return None if base.sha256 == checkpoint.sha256 else base
 
 
 def checkpoint_of(result: common.StageResult) -> common.ArtifactRef:

@@ -144,6 +144,33 @@ def test_the_expert_anchor_term_starts_at_zero_and_holds_the_expert_states_to_th
     assert expert_kl(anchored.model) < 0.5 * expert_kl(free.model)
 
 
+def test_the_expert_anchor_term_holds_the_expert_states_to_the_given_reference_policy(data) -> None:
+    """expert_reference replaces the starting policy as λ_ED's o: a copy of the starting policy
+    trains exactly as none (same weights); another policy (π_0 of a later round) makes the term
+    positive from the first step, and a heavily weighted round ends closer to that policy at the
+    expert rows' target anchors than to its own start."""
+    lib, new, mem, exp = data
+    cfg = lpl.LPLConfig(lambda_expert_der=20.0, epochs=30, batch_size=64, lr=3e-3, min_lr=3e-3,
+                        expert_mix_ratio=1.0, use_memory=False)
+    own = lpl.train_round(fx.tiny_model(lib), new, None, None, exp, cfg)
+    copy = lpl.train_round(fx.tiny_model(lib), new, None, None, exp, cfg, expert_reference=fx.tiny_model(lib))
+    assert all(torch.equal(a, b) for a, b in zip(_weights(own.model).values(), _weights(copy.model).values()))
+    base = fx.tiny_model(lib, seed=7)
+    held = lpl.train_round(fx.tiny_model(lib), new, None, None, exp, cfg, expert_reference=base)
+    assert held.history[0]["loss_expert_der"] > 1e-3
+
+    def expert_kl(model, reference) -> float:
+        ids = torch.from_numpy(exp.target_ids)
+        with torch.no_grad():
+            model.eval()
+            reference.eval()
+            o0 = reference(exp.features.to_torch(), ids.clamp(min=0))
+            o = model(exp.features.to_torch(), ids.clamp(min=0))
+        return float(losses.der_loss(o, o0, ids >= 0).mean())
+
+    assert expert_kl(held.model, base) < 0.5 * expert_kl(own.model, base)
+
+
 def test_a_rounds_ego_state_dropout_replaces_the_planners_while_it_trains_only(data) -> None:
     """lpl.ego_state_dropout = 0 on a planner pretrained with dropout 1 trains exactly as a planner
     without dropout would (same weights), unlike leaving it unset; the planner keeps its own value."""

@@ -57,6 +57,9 @@ def test_two_tiny_rounds_fill_every_view_and_round_2_builds_on_round_1(two_round
     for r in (1, 2):
         _, _, meta = checkpoint_lib.load_checkpoint(root / RUN / f"round={r}" / "train" / "checkpoint.pt")
         assert meta["parent"] == f"{RUN}/round={r - 1}/train/checkpoint.pt"
+    # every round's inputs name pi_0 (round 0's checkpoint), the reference λ_ED may hold the expert states to
+    for r in (1, 2, 3):
+        assert flows.round_inputs_task.fn(str(root), RUN, r).base.rel_path == f"{RUN}/round=0/train/checkpoint.pt"
     # M_2 = selection from M_1 and D_2: samples of both rounds (the tiny capacity holds them all)
     src = cat.query(f"SELECT DISTINCT source_round FROM memory WHERE run = '{RUN}' AND round = 2 ORDER BY 1")
     assert src.column(0).to_pylist() == [1, 2]

@@ -236,3 +236,38 @@ def test_the_train_stage_holds_out_scenarios_and_writes_the_diagnostics_and_the_
     m1 = memory_stage.memory_update_task.fn(root, RUN, 1, None, [inputs["ret1"]], t1, MEMORY)
     for row in memory_stage.load_memory(root, m1)[0].to_pylist():
         assert row["response_logits"] == pytest.approx(resp[row["sample_id"]]["response_logits"])
+
+
+def test_expert_der_reference_base_holds_later_rounds_to_pi_0_and_round_1_is_unchanged(inputs) -> None:
+    """λ_ED against π_0 (`expert_der_reference = base`): in round 1 π_0 is the starting policy, so
+    the weights are those of the default reference; in round 2 the stage reads π_0's checkpoint
+    (a key input: a changed base recomputes the round) and trains differently from holding the
+    expert states to π_1; without a base it refuses in one line."""
+    root, st = inputs["root"], inputs["st"]
+    samples1, samples2 = [inputs["ret1"].file("/samples.npz")], [inputs["ret2"].file("/samples.npz")]
+    start = lpl.LPLConfig(epochs=2, batch_size=4, lr=3e-3, min_lr=3e-3, lambda_expert_der=20.0)
+    to_base = lpl.LPLConfig(epochs=2, batch_size=4, lr=3e-3, min_lr=3e-3, lambda_expert_der=20.0,
+                            expert_der_reference="base")
+
+    def weights(res):
+        return checkpoint.load_checkpoint(st.abspath(res.file("/checkpoint.pt").rel_path))[0].state_dict()
+
+    w1 = weights(train_task.train_task.fn(root, RUN, 1, inputs["base"], samples1, None, inputs["expert"], start))
+    t1_base = train_task.train_task.fn(root, RUN, 1, inputs["base"], samples1, None, inputs["expert"], to_base,
+                                       base=inputs["base"])
+    assert all(np.array_equal(v, weights(t1_base)[k]) for k, v in w1.items())
+    ck1 = t1_base.file("/checkpoint.pt")
+    with pytest.raises(ValueError, match="expert_der_reference = base.*no base checkpoint"):
+        train_task.train_task.fn(root, RUN, 2, ck1, samples2, None, inputs["expert"], to_base)
+    w2_start = weights(train_task.train_task.fn(root, RUN, 2, ck1, samples2, None, inputs["expert"], start))
+    t2_base = train_task.train_task.fn(root, RUN, 2, ck1, samples2, None, inputs["expert"], to_base,
+                                       base=inputs["base"])  # the same path: read the first before
+    assert t2_base.status == "completed"
+    assert not all(np.array_equal(v, weights(t2_base)[k]) for k, v in w2_start.items())
+    # another base is another input: the round is recomputed, not found cached
+    other = st.artifact_path("other", 0, "train", "checkpoint", ext="pt")
+    checkpoint.save_checkpoint(st.abspath(other), fx.tiny_model(fx.tiny_library(), seed=3), fx.tiny_library(),
+                               {"stage": "pretrain"})
+    redo = train_task.train_task.fn(root, RUN, 2, ck1, samples2, None, inputs["expert"], to_base,
+                                    base=_ref(root, other))
+    assert redo.status == "completed" and redo.key != t2_base.key
