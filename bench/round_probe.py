@@ -113,7 +113,7 @@ def main() -> None:
         model = trained
     else:
         reference = None  # λ_ED held to π_0 (expert_der_reference = base) past round 1
-        if cfg.lambda_expert_der > 0 and cfg.expert_der_reference == "base" and args.round_ > 1:
+        if cfg.expert_der_to_base and args.round_ > 1:
             reference = checkpoint_lib.load_checkpoint(run_dir / "round=0/train/checkpoint.pt", library)[0]
         steps = lpl.train_round(model, new, None, None, expert, cfg, expert_reference=reference).steps
     seconds = time.perf_counter() - t0

@@ -135,6 +135,11 @@ class LPLConfig:
     def expert_mix_on(self) -> bool:
         return self.use_expert_mix and not self.expert_only
 
+    @property
+    def expert_der_to_base(self) -> bool:
+        """λ_ED's term holds the expert states to π_0 (a later round's trainer must be given it)."""
+        return self.lambda_expert_der > 0 and self.expert_der_reference == "base" and not self.expert_only
+
     @classmethod
     def variant(cls, name: str, **fields) -> "LPLConfig":
         """The METHOD.md §7 configuration ``name`` (a key of VARIANTS), other fields as given."""

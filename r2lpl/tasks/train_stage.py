@@ -199,9 +199,12 @@ def evaluate_sets(model, sets: Mapping, cfg) -> dict:
     """name -> `diagnostics.PickFigures` of the policy on each sample set (all None: no set)."""
     from r2lpl.model import diagnostics
 
-    return {name: (diagnostics.pick_figures(model, sub, cfg.positive_margin) if sub is not None
-                   else diagnostics.PickFigures())
-            for name, sub in ((n, _diagnostic_subset(s, cfg)) for n, s in sets.items())}
+    out = {}
+    for name, sample_set in sets.items():
+        sub = _diagnostic_subset(sample_set, cfg)
+        out[name] = (diagnostics.pick_figures(model, sub, cfg.positive_margin) if sub is not None
+                     else diagnostics.PickFigures())
+    return out
 
 
 def diagnostics_row(before: Mapping, after: Mapping, round_new, new, held_out, memory_response, cfg) -> dict:
@@ -277,7 +280,7 @@ def _expert_reference(cfg: "lpl.LPLConfig", checkpoint: common.ArtifactRef,
                       base: common.ArtifactRef | None) -> common.ArtifactRef | None:
     """π_0's checkpoint where λ_ED holds the expert states to the base and the round does not start
     from it (None: λ_ED's reference is the round's starting policy, as in round 1)."""
-    if cfg.lambda_expert_der <= 0 or cfg.expert_der_reference != "base" or cfg.expert_only:
+    if not cfg.expert_der_to_base:
         return None
     if base is None:
         raise ValueError("lpl.expert_der_reference = base: the train stage was given no base checkpoint (π_0)")
